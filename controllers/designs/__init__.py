@@ -1,0 +1,1 @@
+"""Controller designs for the seed plants (one module per plant)."""

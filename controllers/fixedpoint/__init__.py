@@ -1,0 +1,105 @@
+"""Fixed-point controller toolchain: design -> discretize -> Q-format realization -> C.
+
+Pipeline::
+
+    sysd = discretize(control.tf([...], [...]), dt=1e-3, method="tustin")   # python-control dt
+    real = sos(sysd, word=16, in_format=QFormat(16, 15))    # or df1, df2t, state_space
+    real.step(raw_in) -> raw_out           # per tick, Python ints
+    real.simulate(raw_array) -> raw_array  # vectorized (numpy int64), same bits
+    pole_zero_report(real); error_stats(real, u); limit_cycle_search(real)
+    export_c(real, "ctl")                  # C99 header + source computing the same bits
+
+Firmware binding (for ``firmware_sim`` nodes)
+---------------------------------------------
+A node gets a controller by name, from keyword arguments or from the mapping a scenario YAML
+gives::
+
+    from controllers.fixedpoint import controller_from_dict, get_controller
+    ctl = controller_from_dict({"realization": "pid", "kp": 4096, "ki": 41, "kd": 0,
+                                "frac": 12, "out_min": 0, "out_max": 1023})
+    ctl = get_controller("sos", tf="1 0.5; 1 -0.9", in_format="Q0.15", word=16)
+    duty = ctl.step(setpoint_raw, measurement_raw)   # every tick
+    ctl.reset()                                      # on (re)start
+
+Every result satisfies :class:`FirmwareController` (``step(setpoint: int, measurement: int)
+-> int`` and ``reset() -> None``); single-input linear realizations are wrapped in
+:class:`ErrorFeedback` (they act on ``sat(setpoint - measurement)`` in their input format).
+Multi-input state-space realizations satisfy :class:`MimoController` (``step_vec(list[int])
+-> list[int]``, ``reset()``): use :func:`get_realization` for them. Names: ``pid``
+(:class:`FixedPID`), ``intpid`` (``controllers.pid.IntPID`` itself), ``df1``, ``df2t``,
+``sos``, ``ss``/``state_space``.
+
+``controllers.pid.IntPID`` *is* the toolchain PID for ``data_word=16, acc_word=32,
+anti_windup="clamping"``: ``FixedPID.from_intpid(pid)`` computes the same bits, and
+``export_c(FixedPID.from_intpid(pid), "pid")`` is its C.
+
+Errors: :class:`hil.errors.RealizationError` (overflow unavoidable, coefficient underflow,
+quantized realization unstable; the message names the signal or coefficient and by how
+much), :class:`hil.errors.ParameterError` (bad values, NaN/inf), :class:`TypeError`
+(unknown keyword arguments).
+"""
+
+from __future__ import annotations
+
+from .analysis import (
+    ClosedLoopResult,
+    ErrorStats,
+    LimitCycleResult,
+    PoleZeroReport,
+    closed_loop_compare,
+    error_stats,
+    limit_cycle_search,
+    pole_zero_report,
+)
+from .cexport import CSource, export_c, write_c
+from .discretize import as_tf, discretize, parse_tf
+from .pid import FixedPID, FloatPIDTwin
+from .program import OverflowRefusal, UnstableRefusal
+from .qformat import QFormat
+from .realizations import LinearRealization, df1, df2t, sos, state_space
+from .registry import (
+    REALIZATIONS,
+    ErrorFeedback,
+    FirmwareController,
+    MimoController,
+    controller_from_dict,
+    get_controller,
+    get_realization,
+    parse_qformat,
+    realization_from_dict,
+)
+
+__all__ = [
+    "REALIZATIONS",
+    "CSource",
+    "ClosedLoopResult",
+    "ErrorFeedback",
+    "ErrorStats",
+    "FirmwareController",
+    "FixedPID",
+    "FloatPIDTwin",
+    "LimitCycleResult",
+    "LinearRealization",
+    "MimoController",
+    "OverflowRefusal",
+    "PoleZeroReport",
+    "QFormat",
+    "UnstableRefusal",
+    "as_tf",
+    "closed_loop_compare",
+    "controller_from_dict",
+    "df1",
+    "df2t",
+    "discretize",
+    "error_stats",
+    "export_c",
+    "get_controller",
+    "get_realization",
+    "limit_cycle_search",
+    "parse_qformat",
+    "pole_zero_report",
+    "realization_from_dict",
+    "sos",
+    "state_space",
+    "write_c",
+]

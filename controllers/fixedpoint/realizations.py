@@ -1,0 +1,627 @@
+"""Linear fixed-point realizations: direct form I, direct form II transposed, biquad cascade,
+scaled state space.
+
+Each builder takes a *discrete* design (python-control ``TransferFunction``/``StateSpace`` with
+``dt > 0`` or ``dt=True``, or ``(num, den)`` in descending powers of z), picks Q formats for
+every internal signal from worst-case bounds, quantizes the coefficients and returns a
+:class:`LinearRealization` whose ``step``/``simulate`` compute exactly what the exported C does.
+
+Common keyword arguments (unknown ones raise :class:`TypeError`):
+
+``in_format``
+    :class:`QFormat` of the input (default Q0.15 in 16 bits).
+``word``, ``coef_word``, ``acc_word``
+    signal/state word, coefficient word (default ``word``), accumulator word (default
+    ``2 * word``), in bits.
+``out_format``
+    impose the output format (e.g. ``QFormat(16, 0)`` for DAC counts); refused if the bound
+    does not fit, unless ``allow_saturation=True``.
+``rounding``, ``overflow``
+    ``"floor" | "nearest" | "convergent"`` and ``"saturate" | "wrap"``.
+``u_max``
+    input bound in real units (default: the input format's full range).
+``ranges``
+    ``"l1"`` (guaranteed: sum of |impulse response|) or ``"sim"`` (max over ``u_sim``, real
+    units, times ``2**guard_bits``), for designs with poles on the unit circle.
+``guard_bits``
+    extra integer bits above the bound.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import control
+import numpy as np
+import numpy.typing as npt
+import scipy.linalg
+import scipy.signal
+
+from hil.errors import ParameterError, RealizationError
+
+from .program import (
+    FloatArray,
+    FloatGraph,
+    FloatStatement,
+    IntProgram,
+    LinearModel,
+    UnstableRefusal,
+    check_finite,
+    quantize_graph,
+)
+from .qformat import (
+    IntArray,
+    QFormat,
+    check_overflow_mode,
+    check_rounding_mode,
+)
+
+__all__ = [
+    "LinearRealization",
+    "RealizeOptions",
+    "df1",
+    "df2t",
+    "sos",
+    "state_space",
+]
+
+_DEFAULT_IN = QFormat(16, 15)
+
+
+@dataclass(frozen=True)
+class RealizeOptions:
+    """Validated word lengths and policies shared by every linear builder."""
+
+    in_format: QFormat = _DEFAULT_IN
+    word: int = 16
+    coef_word: int = 16
+    acc_word: int = 32
+    out_format: QFormat | None = None
+    rounding: str = "nearest"
+    overflow: str = "saturate"
+    u_max: float | None = None
+    ranges: str = "l1"
+    u_sim: tuple[float, ...] | None = None
+    guard_bits: int = 0
+    allow_saturation: bool = False
+
+    @classmethod
+    def from_kwargs(cls, func: str, kwargs: dict[str, Any]) -> RealizeOptions:
+        """Parse keyword arguments, rejecting unknown ones with :class:`TypeError`."""
+        known = set(cls.__dataclass_fields__)
+        bad = sorted(set(kwargs) - known)
+        if bad:
+            raise TypeError(f"{func}() got unexpected keyword arguments: {bad}")
+        kw = dict(kwargs)
+        word = int(kw.get("word", 16))
+        kw.setdefault("coef_word", word)
+        kw.setdefault("acc_word", min(2 * word, 62))
+        if kw.get("u_sim") is not None:
+            kw["u_sim"] = tuple(float(v) for v in np.asarray(kw["u_sim"], dtype=float).ravel())
+        opts = cls(**kw)
+        opts.validate()
+        return opts
+
+    def validate(self) -> None:
+        """Raise :class:`ParameterError` on inconsistent options."""
+        if not isinstance(self.in_format, QFormat):
+            raise ParameterError(f"in_format must be a QFormat, got {self.in_format!r}")
+        for name in ("word", "coef_word", "acc_word"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not 2 <= v <= 62:
+                raise ParameterError(f"{name} must be an int in 2..62, got {v!r}")
+        if self.acc_word < self.word:
+            raise ParameterError(f"acc_word ({self.acc_word}) must be >= word ({self.word})")
+        check_rounding_mode(self.rounding)
+        check_overflow_mode(self.overflow)
+        if self.ranges not in ("l1", "sim"):
+            raise ParameterError(f"ranges must be 'l1' or 'sim', got {self.ranges!r}")
+        if self.ranges == "sim" and not self.u_sim:
+            raise ParameterError("ranges='sim' needs u_sim (an input sequence, real units)")
+        if self.u_max is not None and (not math.isfinite(self.u_max) or self.u_max <= 0):
+            raise ParameterError(f"u_max must be finite and > 0, got {self.u_max}")
+        if self.u_sim is not None and not all(math.isfinite(v) for v in self.u_sim):
+            raise ParameterError("u_sim must be finite")
+
+
+class LinearRealization:
+    """A quantized linear realization: scalar ``step`` and vectorized ``simulate``.
+
+    Raw integers in and out: the input is in :attr:`in_format`, the output in
+    :attr:`out_format` (``raw * 2**-frac`` real units).
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        graph: FloatGraph,
+        program: IntProgram,
+        bounds: FloatArray,
+        headroom: FloatArray,
+        options: RealizeOptions,
+    ) -> None:
+        self.kind = kind
+        self.graph = graph
+        self.program = program
+        self.bounds = bounds
+        self.headroom = headroom
+        self.options = options
+        self._code = program.compiled()
+        self._regs = [0] * len(program.names)
+        self._n_in = program.n_in
+        self._out = program.outputs
+
+    # -- introspection ---------------------------------------------------------------
+    @property
+    def in_format(self) -> QFormat:
+        """Format of input 0."""
+        return self.program.formats[0]
+
+    @property
+    def out_format(self) -> QFormat:
+        """Format of output 0."""
+        return self.program.formats[self.program.outputs[0]]
+
+    @property
+    def n_inputs(self) -> int:
+        """Number of inputs."""
+        return self._n_in
+
+    @property
+    def n_outputs(self) -> int:
+        """Number of outputs."""
+        return len(self._out)
+
+    @property
+    def order(self) -> int:
+        """Number of state registers."""
+        return self.program.n_states
+
+    def design_model(self) -> LinearModel:
+        """The unquantized design as a state-space model of this structure."""
+        return self.graph.model()
+
+    def quantized_model(self) -> LinearModel:
+        """The model of the quantized coefficients."""
+        return self.program.model()
+
+    def formats(self) -> dict[str, QFormat]:
+        """Register name -> Q format."""
+        return dict(zip(self.program.names, self.program.formats, strict=True))
+
+    def min_headroom(self) -> float:
+        """Smallest headroom (bits) over all nodes."""
+        idx = [s.target for s in self.program.statements]
+        return float(np.min(self.headroom[idx])) if idx else math.inf
+
+    # -- scalar path ---------------------------------------------------------------------
+    def reset(self) -> None:
+        """Zero every state."""
+        self._regs = [0] * len(self.program.names)
+
+    @property
+    def state(self) -> list[int]:
+        """Raw state registers (in their own formats)."""
+        return self._regs[self._n_in : self._n_in + self.program.n_states]
+
+    def set_state(self, values: Sequence[int]) -> None:
+        """Load raw state values (each must fit its format)."""
+        ns = self.program.n_states
+        if len(values) != ns:
+            raise ParameterError(f"expected {ns} states, got {len(values)}")
+        for k, v in enumerate(values):
+            f = self.program.formats[self._n_in + k]
+            if not f.contains(int(v)):
+                raise ParameterError(f"state {self.program.names[self._n_in + k]}={v} outside {f.name}")
+            self._regs[self._n_in + k] = int(v)
+
+    def step(self, x: int) -> int:
+        """One sample of a single-input realization: raw input -> raw output."""
+        regs = self._regs
+        regs[0] = x
+        self.program.step_regs(regs, self._code)
+        return regs[self._out[0]]
+
+    def step_vec(self, u: Sequence[int]) -> list[int]:
+        """One sample of a multi-input realization."""
+        regs = self._regs
+        regs[: self._n_in] = list(u)
+        self.program.step_regs(regs, self._code)
+        return [regs[o] for o in self._out]
+
+    # -- vectorized path -----------------------------------------------------------------
+    def simulate(self, u: npt.ArrayLike) -> IntArray:
+        """Run from zero state (not touching :meth:`step`'s state), bit-identical to ``step``.
+
+        :param u: raw inputs; SISO: shape (..., n) (time last, leading axes are independent
+            runs); MIMO: shape (..., n, n_in).
+        :returns: raw outputs, shape (..., n) for SISO, (..., n, n_out) otherwise.
+        """
+        a = np.asarray(u, dtype=np.int64)
+        siso = self._n_in == 1 and self.n_outputs == 1
+        if siso:
+            a = a[..., None]
+        y, _ = self.program.simulate_regs(a)
+        return y[..., 0] if siso else y
+
+    def simulate_float(self, u: npt.ArrayLike) -> FloatArray:
+        """The unquantized design's response to real-valued ``u`` ((n,) or (n, n_in))."""
+        y, _ = self.graph.simulate_float(u)
+        return y[:, 0] if y.shape[1] == 1 and np.ndim(u) == 1 else y
+
+    def __repr__(self) -> str:
+        return (
+            f"<LinearRealization {self.kind} order={self.order} in={self.in_format.name} "
+            f"out={self.out_format.name} headroom>={self.min_headroom():.2f} bits>"
+        )
+
+
+# -- design input normalisation -----------------------------------------------------------
+
+
+def _tf_coeffs(design: Any) -> tuple[FloatArray, FloatArray]:
+    if isinstance(design, tuple) and len(design) == 2:
+        num = check_finite(design[0], "numerator").ravel()
+        den = check_finite(design[1], "denominator").ravel()
+    elif isinstance(design, control.LTI):
+        _check_discrete(design)
+        tf = control.tf(design)
+        if tf.ninputs != 1 or tf.noutputs != 1:
+            raise ParameterError("this structure is single-input single-output; use state_space")
+        num = check_finite(tf.num[0][0], "numerator").ravel()
+        den = check_finite(tf.den[0][0], "denominator").ravel()
+    else:
+        raise ParameterError(f"design must be (num, den) or a discrete LTI system, got {design!r}")
+    den = np.trim_zeros(den, "f")
+    if den.size == 0 or den[0] == 0:
+        raise ParameterError("denominator is zero")
+    num = np.trim_zeros(num, "f")
+    if num.size == 0:
+        num = np.zeros(1)
+    if num.size > den.size:
+        raise ParameterError("improper transfer function (numerator degree > denominator)")
+    # pad numerator to den length (causal, delays at the front)
+    num = np.concatenate([np.zeros(den.size - num.size), num])
+    return num / den[0], den / den[0]
+
+
+def _check_discrete(sys: control.LTI) -> None:
+    if sys.dt == 0 or sys.dt is None:
+        raise ParameterError(
+            "design is continuous (dt=0): discretize it first (controllers.fixedpoint.discretize)"
+        )
+
+
+def _finish(kind: str, graph: FloatGraph, opts: RealizeOptions, in_formats: list[QFormat]) -> LinearRealization:
+    n_in = graph.n_in
+    u_max = [opts.u_max if opts.u_max is not None else max(-f.min_value, f.max_value) for f in in_formats]
+    if opts.ranges == "l1":
+        bounds = graph.l1_bounds(u_max)
+    else:
+        assert opts.u_sim is not None
+        u = np.asarray(opts.u_sim, dtype=float).reshape(-1, n_in)
+        _, regs = graph.simulate_float(u)
+        bounds = np.max(np.abs(regs), axis=0)
+    fixed = {graph.outputs[0]: opts.out_format} if opts.out_format is not None else None
+    prog, headroom = quantize_graph(
+        graph,
+        in_formats,
+        word=opts.word,
+        coef_word=opts.coef_word,
+        acc_word=opts.acc_word,
+        rounding=check_rounding_mode(opts.rounding),
+        overflow=check_overflow_mode(opts.overflow),
+        bounds=bounds,
+        fixed_formats=fixed,
+        allow_saturation=opts.allow_saturation,
+        guard_bits=opts.guard_bits,
+    )
+    real = LinearRealization(kind, graph, prog, bounds, headroom, opts)
+    check_quantized_stability(real)
+    return real
+
+
+def check_quantized_stability(real: LinearRealization) -> None:
+    """Refuse a realization whose quantized poles left the stability region of the design.
+
+    :raises UnstableRefusal: naming the coefficient whose quantization moves the dominant pole
+        the most, and by how much.
+    """
+    rd = real.design_model().spectral_radius
+    rq = real.quantized_model().spectral_radius
+    limit = 1.0 - 1e-12 if rd < 1.0 - 1e-12 else 1.0 + 1e-9
+    if rq < limit:
+        return
+    # sensitivity: apply one coefficient's quantization error at a time
+    prog, graph = real.program, real.graph
+    worst = ("?", 0.0, 0.0, 0.0)
+    for fs, qs in zip(graph.statements, prog.statements, strict=True):
+        qw = {t.name: prog.weight(qs, t) for t in qs.terms}
+        for i, (src, w, nm) in enumerate(fs.terms):
+            if nm not in qw or qw[nm] == w:
+                continue
+            terms = list(fs.terms)
+            terms[i] = (src, qw[nm], nm)
+            g2 = FloatGraph(
+                graph.registers,
+                [FloatStatement(s.target, tuple(terms)) if s is fs else s for s in graph.statements],
+                graph.state_next,
+                graph.outputs,
+            )
+            r = g2.model().spectral_radius
+            if r - rd > worst[1]:
+                worst = (nm, r - rd, w, qw[nm])
+    raise UnstableRefusal(
+        f"quantized {real.kind} realization is unstable: max |pole| {rq:.9g} (design {rd:.9g}); "
+        f"most sensitive coefficient {worst[0]}: {worst[2]:.9g} -> {worst[3]:.9g} "
+        f"(error {worst[3] - worst[2]:.3g}) moves the pole radius by {worst[1]:.3g}; "
+        "use more coefficient bits or another structure (sos, state_space)"
+    )
+
+
+# -- structures ------------------------------------------------------------------------------
+
+
+def df1(design: Any, **kwargs: Any) -> LinearRealization:
+    """Direct form I: ``y = sum b_k x[n-k] - sum a_k y[n-k]``, one rounding per sample.
+
+    States are the input and output delay lines (in the input and output formats).
+    :raises RealizationError: see the module docstring; :raises TypeError: unknown keywords.
+    """
+    opts = RealizeOptions.from_kwargs("df1", kwargs)
+    b, a = _tf_coeffs(design)
+    n = a.size - 1
+    g = FloatGraph()
+    x = g.add("x", "input")
+    xs = [g.add(f"x{k}", "state") for k in range(1, n + 1)]
+    ys = [g.add(f"y{k}", "state") for k in range(1, n + 1)]
+    y = g.add("y", "node")
+    terms = [(x, float(b[0]), "b0")]
+    terms += [(xs[k - 1], float(b[k]), f"b{k}") for k in range(1, n + 1)]
+    terms += [(ys[k - 1], -float(a[k]), f"a{k}") for k in range(1, n + 1)]
+    g.statements.append(FloatStatement(y, tuple(terms)))
+    g.state_next = [x, *xs[:-1], y, *ys[:-1]] if n else []
+    g.outputs = [y]
+    return _finish("df1", g, opts, [opts.in_format])
+
+
+def df2t(design: Any, **kwargs: Any) -> LinearRealization:
+    """Direct form II transposed: ``y = b0 x + s1``, ``s_k' = b_k x - a_k y + s_{k+1}``.
+
+    The ``s_k`` states each get a format from their own L1 bound (``word`` bits).
+    """
+    opts = RealizeOptions.from_kwargs("df2t", kwargs)
+    b, a = _tf_coeffs(design)
+    n = a.size - 1
+    g = FloatGraph()
+    x = g.add("x", "input")
+    ss = [g.add(f"s{k}", "state") for k in range(1, n + 1)]
+    y = g.add("y", "node")
+    sn = [g.add(f"s{k}_next", "node") for k in range(1, n + 1)]
+    g.statements.append(
+        FloatStatement(y, ((x, float(b[0]), "b0"), *(((ss[0], 1.0, "s1"),) if n else ())))
+    )
+    for k in range(1, n + 1):
+        terms = [(x, float(b[k]), f"b{k}"), (y, -float(a[k]), f"a{k}")]
+        if k < n:
+            terms.append((ss[k], 1.0, f"s{k + 1}"))
+        g.statements.append(FloatStatement(sn[k - 1], tuple(terms)))
+    g.state_next = sn
+    g.outputs = [y]
+    return _finish("df2t", g, opts, [opts.in_format])
+
+
+def _sos_matrix(design: Any, pairing: str) -> FloatArray:
+    if isinstance(design, np.ndarray) and design.ndim == 2 and design.shape[1] == 6:
+        m = check_finite(design, "sos")
+        if np.any(m[:, 3] == 0):
+            raise ParameterError("sos rows need a0 != 0")
+        return np.asarray(m / m[:, 3:4], dtype=float)
+    b, a = _tf_coeffs(design)
+    z, p, k = scipy.signal.tf2zpk(b, a)
+    return np.asarray(scipy.signal.zpk2sos(z, p, k, pairing=pairing), dtype=float)
+
+
+def sos(design: Any, *, pairing: str = "nearest", **kwargs: Any) -> LinearRealization:
+    """Cascade of direct-form-I biquads (second-order sections).
+
+    Poles and zeros are paired and ordered by :func:`scipy.signal.zpk2sos` (``pairing=
+    "nearest"``: each pole pair with the nearest zeros; sections ordered with the poles
+    closest to the unit circle last, which keeps the high-Q sections' noise gain at the end of
+    the chain). Every section output gets its own Q format from its L1 bound, so gain is
+    distributed by power-of-two scaling. ``design`` may also be an (n, 6) SOS array.
+    """
+    opts = RealizeOptions.from_kwargs("sos", kwargs)
+    if pairing not in ("nearest", "keep_odd", "minimal"):
+        raise ParameterError(f"pairing must be nearest, keep_odd or minimal, got {pairing!r}")
+    m = _sos_matrix(design, pairing)
+    g = FloatGraph()
+    x = g.add("x", "input")
+    nsec = m.shape[0]
+    st = []
+    for i in range(nsec):
+        st.append([g.add(f"s{i}.x1", "state"), g.add(f"s{i}.x2", "state"),
+                   g.add(f"s{i}.y1", "state"), g.add(f"s{i}.y2", "state")])
+    nxt: list[int] = []
+    src = x
+    for i in range(nsec):
+        b0, b1, b2, _, a1, a2 = (float(v) for v in m[i])
+        yi = g.add(f"s{i}.y", "node")
+        x1, x2, y1, y2 = st[i]
+        g.statements.append(
+            FloatStatement(
+                yi,
+                (
+                    (src, b0, f"s{i}.b0"),
+                    (x1, b1, f"s{i}.b1"),
+                    (x2, b2, f"s{i}.b2"),
+                    (y1, -a1, f"s{i}.a1"),
+                    (y2, -a2, f"s{i}.a2"),
+                ),
+            )
+        )
+        nxt += [src, x1, yi, y1]
+        src = yi
+    g.state_next = nxt
+    g.outputs = [src]
+    return _finish("sos", g, opts, [opts.in_format])
+
+
+def _balanced(A: FloatArray, B: FloatArray, C: FloatArray) -> FloatArray | None:
+    """Balancing transform T (x = T z), or None when the Gramians do not exist."""
+    if A.size and np.max(np.abs(np.linalg.eigvals(A))) >= 1.0 - 1e-9:
+        return None
+    try:
+        wc = scipy.linalg.solve_discrete_lyapunov(A, B @ B.T)
+        wo = scipy.linalg.solve_discrete_lyapunov(A.T, C.T @ C)
+        lc = np.linalg.cholesky((wc + wc.T) / 2)
+        lo = np.linalg.cholesky((wo + wo.T) / 2)
+    except np.linalg.LinAlgError:
+        return None
+    u, s, vt = np.linalg.svd(lo.T @ lc)
+    t = lc @ vt.T @ np.diag(s**-0.5)
+    return np.asarray(t, dtype=float) if np.all(np.isfinite(t)) else None
+
+
+def _modal(A: FloatArray) -> FloatArray | None:
+    """Real modal (block-diagonal) transform T (x = T z), or None if ill conditioned."""
+    if not A.size:
+        return np.zeros((0, 0))
+    w, v = np.linalg.eig(A)
+    cols: list[FloatArray] = []
+    used = np.zeros(w.size, dtype=bool)
+    order = np.argsort(-np.abs(w), kind="stable")
+    for i in order:
+        if used[i]:
+            continue
+        used[i] = True
+        if abs(w[i].imag) > 1e-12 * max(1.0, abs(w[i])):
+            j = next(
+                (j for j in order if not used[j] and abs(w[j] - np.conj(w[i])) < 1e-9 * max(1.0, abs(w[i]))),
+                None,
+            )
+            if j is None:
+                return None
+            used[j] = True
+            vi = v[:, i] if w[i].imag > 0 else v[:, j]
+            cols += [vi.real, vi.imag]
+        else:
+            cols.append(v[:, i].real)
+    t = np.column_stack(cols)
+    if np.linalg.cond(t) > 1e10:
+        return None
+    return np.asarray(t, dtype=float)
+
+
+def _ss_graph(A: FloatArray, B: FloatArray, C: FloatArray, D: FloatArray) -> FloatGraph:
+    n, m = B.shape
+    p = C.shape[0]
+    g = FloatGraph()
+    u = [g.add(f"u{j}" if m > 1 else "u", "input") for j in range(m)]
+    x = [g.add(f"x{i}", "state") for i in range(n)]
+    y = [g.add(f"y{o}" if p > 1 else "y", "node") for o in range(p)]
+    xn = [g.add(f"x{i}_next", "node") for i in range(n)]
+    for o in range(p):
+        g.statements.append(
+            FloatStatement(
+                y[o],
+                tuple((x[i], float(C[o, i]), f"C[{o},{i}]") for i in range(n))
+                + tuple((u[j], float(D[o, j]), f"D[{o},{j}]") for j in range(m)),
+            )
+        )
+    for i in range(n):
+        g.statements.append(
+            FloatStatement(
+                xn[i],
+                tuple((x[k], float(A[i, k]), f"A[{i},{k}]") for k in range(n))
+                + tuple((u[j], float(B[i, j]), f"B[{i},{j}]") for j in range(m)),
+            )
+        )
+    g.state_next = xn
+    g.outputs = y
+    return g
+
+
+def state_space(design: Any, *, form: str = "auto", **kwargs: Any) -> LinearRealization:
+    """Scaled state-space realization (MIMO allowed; intended for orders up to ~12).
+
+    The state coordinates are ``form="modal"`` (real block-diagonal), ``"balanced"`` (equal
+    controllability and observability Gramians; stable designs only), ``"given"`` (as
+    passed) or ``"auto"``: each candidate is quantized and the one whose quantized poles move
+    least is kept (lowest coefficient sensitivity). States are then diagonally rescaled so
+    each state's worst-case bound is 1 (real), so every state uses its word fully.
+
+    ``in_format`` applies to every input; ``design`` is a discrete ``StateSpace``/
+    ``TransferFunction`` or ``(A, B, C, D)``.
+    """
+    opts = RealizeOptions.from_kwargs("state_space", kwargs)
+    if form not in ("auto", "modal", "balanced", "given"):
+        raise ParameterError(f"form must be auto, modal, balanced or given, got {form!r}")
+    if isinstance(design, tuple) and len(design) == 4:
+        A, B, C, D = (np.atleast_2d(check_finite(mat, "state-space matrix")) for mat in design)
+    elif isinstance(design, control.LTI):
+        _check_discrete(design)
+        ss = control.ss(design)
+        A, B, C, D = (np.atleast_2d(check_finite(mat, "state-space matrix")) for mat in (ss.A, ss.B, ss.C, ss.D))
+    else:
+        raise ParameterError(f"design must be (A, B, C, D) or a discrete LTI system, got {design!r}")
+    n = A.shape[0]
+    if A.shape != (n, n) or B.shape[0] != n or C.shape[1] != n or D.shape != (C.shape[0], B.shape[1]):
+        raise ParameterError(f"inconsistent shapes A{A.shape} B{B.shape} C{C.shape} D{D.shape}")
+    cands: list[tuple[str, FloatArray]] = []
+    if form in ("auto", "modal"):
+        t = _modal(A)
+        if t is not None:
+            cands.append(("modal", t))
+    if form in ("auto", "balanced"):
+        t = _balanced(A, B, C)
+        if t is not None:
+            cands.append(("balanced", t))
+    if form == "given" or (form == "auto" and not cands):
+        cands.append(("given", np.eye(n)))
+    if not cands:
+        raise RealizationError(f"no {form} form exists for this design")
+    in_formats = [opts.in_format] * B.shape[1]
+    best: tuple[float, LinearRealization] | None = None
+    errors: list[str] = []
+    for name, t in cands:
+        ti = np.linalg.inv(t) if n else t
+        a2, b2, c2 = ti @ A @ t, ti @ B, C @ t
+        g = _ss_graph(a2, b2, c2, D)
+        # diagonal rescale so every state's bound is 1
+        try:
+            u_max = [opts.u_max or max(-f.min_value, f.max_value) for f in in_formats]
+            if opts.ranges == "l1":
+                bx = g.l1_bounds(u_max)[g.n_in : g.n_in + n]
+            else:
+                assert opts.u_sim is not None
+                _, regs = g.simulate_float(np.asarray(opts.u_sim, dtype=float).reshape(-1, g.n_in))
+                bx = np.max(np.abs(regs), axis=0)[g.n_in : g.n_in + n]
+            sc = np.where(bx > 0, bx, 1.0)
+            s, si = np.diag(sc), np.diag(1.0 / sc)
+            g = _ss_graph(si @ a2 @ s, si @ b2, c2 @ s, D)
+            real = _finish(f"state_space[{name}]", g, opts, in_formats)
+        except RealizationError as exc:
+            errors.append(f"{name}: {exc}")
+            continue
+        pd = real.design_model().poles
+        pq = real.quantized_model().poles
+        disp = _pole_displacement(pd, pq)
+        if best is None or disp < best[0]:
+            best = (disp, real)
+    if best is None:
+        raise RealizationError("state-space realization refused: " + "; ".join(errors))
+    return best[1]
+
+
+def _pole_displacement(pd: npt.NDArray[np.complex128], pq: npt.NDArray[np.complex128]) -> float:
+    if not pd.size:
+        return 0.0
+    from scipy.optimize import linear_sum_assignment
+
+    cost = np.abs(pd[:, None] - pq[None, :])
+    r, c = linear_sum_assignment(cost)
+    return float(np.max(cost[r, c]))

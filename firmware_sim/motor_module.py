@@ -1,0 +1,147 @@
+"""OS4 motor module firmware: a PIC16F876 running an integer PID speed regulator.
+
+Inputs: MOTOR_SPEED (encoder counts per period, from the plant), MOTOR_SETPOINT (counts per
+tick, from the gateway). Output: MOTOR_PWM (10-bit duty) every tick, echoing the sequence number
+of the speed sample it answers (the lockstep barrier matches on it). Watchdogs: no speed frame
+for ``WDG_SENS`` ticks, or no setpoint for ``WDG_SP`` ticks (0 = off) while armed → PWM 0 and
+FAULT. Gains are raw Q5.10 (``frac_bits`` = 10): KP 10240 means 10.0 duty counts per count/tick.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from controllers.pid import IntPID, PIDGains
+from firmware_sim.eeprom import (
+    PTYPE_INT16,
+    PTYPE_UINT8,
+    PTYPE_UINT16,
+    ParamDef,
+    ParamStore,
+)
+from firmware_sim.node import AckResult, Fault, McuNode, NodeCommand, NodeState
+from hil.protocol.codec import Frame
+
+__all__ = ["GAIN_FRAC", "MotorModule"]
+
+GAIN_FRAC = 10
+
+_TABLE = (
+    ParamDef("KP", PTYPE_INT16, 10240, 0, 32767, GAIN_FRAC, doc="proportional gain, duty/count"),
+    ParamDef("KI", PTYPE_INT16, 148, 0, 32767, GAIN_FRAC, doc="integral gain, duty/count/tick"),
+    ParamDef("KD", PTYPE_INT16, 0, 0, 32767, GAIN_FRAC, doc="derivative gain, duty·tick/count"),
+    ParamDef("I_LIM", PTYPE_UINT16, 1023, 0, 1023, doc="integrator bound, duty counts"),
+    ParamDef("D_SHIFT", PTYPE_UINT8, 2, 0, 8, doc="derivative filter shift"),
+    ParamDef("SPD_MAX", PTYPE_INT16, 120, 1, 200, doc="largest setpoint, counts/tick"),
+    ParamDef("WDG_SENS", PTYPE_UINT16, 50, 1, 10000, doc="speed-frame watchdog, ticks"),
+    ParamDef("WDG_SP", PTYPE_UINT16, 500, 0, 60000, doc="setpoint watchdog, ticks (0 off)"),
+    ParamDef("TLM_DIV", PTYPE_UINT8, 10, 0, 255, doc="ticks between MOTOR_TLM (0 off)"),
+    ParamDef("STAT_DIV", PTYPE_UINT16, 100, 0, 10000, doc="ticks between NODE_STATUS"),
+)
+
+
+class MotorModule(McuNode):
+    """The motor module firmware (see the module docstring)."""
+
+    firmware = "motor_module"
+
+    def __init__(self, node_id: int, params: ParamStore, period_s: float = 1e-3, **kw: object)\
+            -> None:
+        super().__init__(node_id, params, period_s, **kw)  # type: ignore[arg-type]
+        p = params.get
+        self.pid = IntPID(
+            PIDGains(p("KP"), p("KI"), p("KD"), GAIN_FRAC),
+            out_min=0,
+            out_max=1023,
+            i_limit=p("I_LIM"),
+            d_shift=p("D_SHIFT"),
+        )
+        self.setpoint = 0
+        self.speed = 0
+        self.speed_seq = 0
+        self.duty = 0
+        self.since_speed = 0
+        self.since_setpoint = 0
+        self.setpoint_watchdog = True
+        self._cache()
+
+    @staticmethod
+    def table() -> Sequence[ParamDef]:
+        return _TABLE
+
+    def _cache(self) -> None:
+        p = self.params.get
+        self.spd_max = p("SPD_MAX")
+        self.wdg_sens = p("WDG_SENS")
+        self.wdg_sp = p("WDG_SP")
+        self.tlm_div = p("TLM_DIV")
+        self.stat_div = p("STAT_DIV")
+
+    def status_divider(self) -> int:
+        return int(self.stat_div)
+
+    def on_param_changed(self, d: ParamDef) -> None:
+        p = self.params.get
+        if d.name in ("KP", "KI", "KD"):
+            self.pid.set_gains(PIDGains(p("KP"), p("KI"), p("KD"), GAIN_FRAC))
+        elif d.name == "I_LIM":
+            self.pid.set_i_limit(p("I_LIM"))
+        elif d.name == "D_SHIFT":
+            self.pid.d_shift = p("D_SHIFT")
+        self._cache()
+
+    def on_arm(self) -> None:
+        self.pid.reset()
+        self.since_setpoint = 0
+        self.since_speed = 0
+
+    def on_frame(self, frame: Frame) -> bool:
+        if frame.name == "MOTOR_SPEED":
+            self.speed = frame["counts"]
+            self.speed_seq = frame["seq"]
+            self.since_speed = 0
+            return True
+        if frame.name == "MOTOR_SETPOINT":
+            sp = frame["setpoint"]
+            ok = 0 <= sp <= self.spd_max
+            if ok:
+                self.setpoint = sp
+                self.since_setpoint = 0
+            if frame["ack_req"]:
+                result = AckResult.ACCEPTED if ok else AckResult.DENIED
+                self.send("CMD_ACK", command=NodeCommand.SETPOINT, seq=frame["seq"],
+                          result=int(result))
+            return True
+        return False
+
+    def safe_outputs(self) -> None:
+        self.duty = 0
+        self.pid.reset()
+
+    def control(self) -> int:
+        self.since_speed += 1
+        self.since_setpoint += 1
+        cycles = 0
+        if self.state == NodeState.ARMED:
+            if self.since_speed > self.wdg_sens:
+                self.enter_fault(Fault.SENSOR_TIMEOUT)
+            elif self.setpoint_watchdog and self.wdg_sp and self.since_setpoint > self.wdg_sp:
+                self.enter_fault(Fault.SETPOINT_TIMEOUT)
+            else:
+                self.duty = self.pid.step(self.setpoint, self.speed)
+                cycles = 3 * self.cycles.mul16 + 14 * self.cycles.alu32
+        else:
+            self.duty = 0
+        armed = self.state == NodeState.ARMED
+        flags = (1 if armed else 0) | (2 if self.state == NodeState.FAULT else 0)
+        if self.tlm_div and self.ticks % self.tlm_div == 0:
+            self.send(
+                "MOTOR_TLM",
+                setpoint=self.setpoint,
+                speed=self.speed,
+                duty=self.duty,
+                state=int(self.state),
+                tick=self.ticks & 0xFF,
+            )
+        self.send_actuator("MOTOR_PWM", seq=self.speed_seq, duty=self.duty, flags=flags)
+        return cycles

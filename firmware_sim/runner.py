@@ -1,0 +1,252 @@
+"""Runs a firmware node on a bus: real-time ticks on absolute deadlines, or lockstep.
+
+Real time: the node ticks every period on the monotonic clock (:class:`hil.timing.Pacer`);
+between ticks frames go into its RX FIFO; at each tick the FIFO is drained, then the control
+runs. Deadline misses are added to the node's overrun counter (reported in NODE_STATUS).
+
+Lockstep: the node ticks once per sensor frame from the plant, so the plant's step k and the
+node's tick k are the same instant of simulated time; other frames are serviced as they arrive.
+A plant that stops sending while running (``plant_timeout_s`` of wall time, or 30 s while the
+simulation is paused) puts the node into its failsafe (FAULT, PLANT_LOST, outputs off).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+
+import can
+
+from firmware_sim.eeprom import ParamStore
+from firmware_sim.node import Fault, McuNode, NodeState
+from hil.bus.connection import open_bus
+from hil.errors import ConfigError
+from hil.protocol.codec import Codec
+from hil.timing import Pacer
+
+__all__ = ["FIRMWARES", "NodeRunner", "make_node"]
+
+log = logging.getLogger(__name__)
+
+# Firmware name → (module, class); imported only when asked for.
+FIRMWARES: dict[str, tuple[str, str]] = {
+    "motor_module": ("firmware_sim.motor_module", "MotorModule"),
+}
+
+PAUSED_TIMEOUT_S = 30.0
+IDLE_STATUS_S = 2.0
+
+
+def make_node(
+    firmware: str, node_id: int, *, store: Path | None = None, period_s: float = 1e-3
+) -> McuNode:
+    """Build firmware ``firmware`` as node ``node_id`` with its parameter store file.
+
+    :raises ConfigError: unknown firmware.
+    """
+    try:
+        module, cls_name = FIRMWARES[firmware]
+    except KeyError:
+        raise ConfigError(
+            f"unknown firmware {firmware!r}; known: {', '.join(sorted(FIRMWARES))}"
+        ) from None
+    cls: type[McuNode] = getattr(importlib.import_module(module), cls_name)
+    params = ParamStore(cls.table(), store)
+    return cls(node_id, params, period_s)
+
+
+@dataclass
+class RunStats:
+    """Real-time pacing figures of one run (ns)."""
+
+    lateness_ns: list[int] = field(default_factory=list)
+    overruns: int = 0
+    skipped: int = 0
+
+    def to_json(self) -> dict[str, object]:
+        lat = sorted(self.lateness_ns)
+
+        def pct(q: float) -> int:
+            return lat[min(len(lat) - 1, int(q * len(lat)))] if lat else 0
+
+        return {
+            "ticks": len(lat),
+            "overruns": self.overruns,
+            "skipped": self.skipped,
+            "lateness_ns": {"p50": pct(0.5), "p90": pct(0.9), "p99": pct(0.99),
+                            "p999": pct(0.999), "max": lat[-1] if lat else 0},
+        }
+
+
+class NodeRunner:
+    """Moves frames between a bus and a node, and decides when the node ticks.
+
+    :param node: the firmware node.
+    :param bus: an open python-can bus (the runner closes it).
+    :param lockstep: tick on sensor frames instead of the clock.
+    :param plant_timeout_s: lockstep: wall time without plant frames before the failsafe.
+    """
+
+    def __init__(
+        self,
+        node: McuNode,
+        bus: can.BusABC,
+        *,
+        lockstep: bool = False,
+        plant_timeout_s: float = 1.0,
+        record_lateness: bool = False,
+    ) -> None:
+        self.node = node
+        self.bus = bus
+        self.lockstep = lockstep
+        self.plant_timeout_s = plant_timeout_s
+        self.record_lateness = record_lateness
+        self.stats = RunStats()
+        self._stop = False
+        codec = node.codec
+        self._sim_status_id = codec.frame_id("SIM_STATUS", 0)
+        self._sensor_ids = {codec.frame_id("MOTOR_SPEED", node.node_id)}
+        self._sim_paused = True
+        bus.set_filters([
+            {"can_id": node.node_id, "can_mask": 0x00F, "extended": False},
+            {"can_id": 0, "can_mask": 0x00F, "extended": False},
+        ])
+        if lockstep and hasattr(node, "setpoint_watchdog"):
+            # Lockstep: the gateway's wall-clock keep-alives would land at racy steps; the
+            # setpoint watchdog is off, the plant-liveness watchdog is on.
+            node.setpoint_watchdog = False  # type: ignore[attr-defined]
+
+    def stop(self, *_: object) -> None:
+        """Ask the loop to end after the current tick."""
+        self._stop = True
+
+    def flush(self) -> None:
+        """Send the node's queued frames."""
+        tx = self.node.tx + self.node.tx_last
+        self.node.tx, self.node.tx_last = [], []
+        for msg in tx:
+            try:
+                self.bus.send(msg)
+            except can.CanError as exc:
+                log.warning("node %d: send failed: %s", self.node.node_id, exc)
+
+    def _track_sim(self, msg: can.Message) -> None:
+        if msg.arbitration_id == self._sim_status_id and len(msg.data) >= 1:
+            self._sim_paused = msg.data[0] != 0
+
+    def run_realtime(self, duration_s: float | None = None) -> RunStats:
+        """Tick every ``node.period_s`` on absolute deadlines until stopped."""
+        node, bus = self.node, self.bus
+        period_ns = round(node.period_s * 1e9)
+        pacer = Pacer(period_ns)
+        end = None if duration_s is None else time.monotonic_ns() + int(duration_s * 1e9)
+        node.send_status()
+        self.flush()
+        margin = pacer.spin_margin_ns
+        while not self._stop and (end is None or time.monotonic_ns() < end):
+            while True:
+                rem = pacer.remaining_ns() - margin
+                if rem <= 0:
+                    break
+                msg = bus.recv(timeout=rem / 1e9)
+                if msg is not None:
+                    self._track_sim(msg)
+                    node.receive(msg)
+            before = pacer.overruns
+            lateness = pacer.wait()
+            while (msg := bus.recv(timeout=0)) is not None:
+                self._track_sim(msg)
+                node.receive(msg)
+            node.overruns += pacer.overruns - before
+            node.service()
+            node.tick()
+            self.flush()
+            if self.record_lateness:
+                self.stats.lateness_ns.append(lateness)
+        self.stats.overruns, self.stats.skipped = pacer.overruns, pacer.skipped
+        return self.stats
+
+    def run_lockstep(self) -> RunStats:
+        """Tick once per sensor frame; failsafe when the plant goes quiet."""
+        node, bus = self.node, self.bus
+        node.send_status()
+        self.flush()
+        last_plant = time.monotonic()
+        last_status = last_plant
+        while not self._stop:
+            msg = bus.recv(timeout=0.05)
+            now = time.monotonic()
+            if msg is None:
+                limit = PAUSED_TIMEOUT_S if self._sim_paused else self.plant_timeout_s
+                if node.state == NodeState.ARMED and now - last_plant > limit:
+                    log.warning("node %d: plant silent %.2f s: failsafe", node.node_id,
+                                now - last_plant)
+                    node.enter_fault(Fault.PLANT_LOST)
+                if now - last_status > IDLE_STATUS_S and now - last_plant > IDLE_STATUS_S:
+                    node.send_status()
+                    last_status = now
+                self.flush()
+                continue
+            if msg.arbitration_id == self._sim_status_id:
+                self._track_sim(msg)
+                last_plant = now
+                continue
+            is_sensor = msg.arbitration_id in self._sensor_ids
+            if is_sensor:
+                last_plant = now
+                self._sim_paused = False
+            node.receive(msg)
+            consumed = node.service()
+            if is_sensor and any(f.name == "MOTOR_SPEED" for f in consumed):
+                node.tick()
+                last_status = now
+            self.flush()
+        return self.stats
+
+    def close(self) -> None:
+        """Shut the bus down (idempotent)."""
+        self.bus.shutdown()
+
+
+def main_node(
+    firmware: str,
+    node_id: int,
+    bus_conn: str,
+    *,
+    lockstep: bool,
+    period_s: float,
+    store: Path | None,
+    plant_timeout_s: float,
+    stats_path: Path | None,
+    duration_s: float | None = None,
+) -> int:
+    """Entry point of ``hil mcu``: run until SIGTERM/SIGINT; returns the exit code."""
+    node = make_node(firmware, node_id, store=store, period_s=period_s)
+    if node.params.load_error:
+        log.warning("node %d: %s", node_id, node.params.load_error)
+    bus = open_bus(bus_conn)
+    runner = NodeRunner(node, bus, lockstep=lockstep, plant_timeout_s=plant_timeout_s,
+                        record_lateness=stats_path is not None)
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        runner.stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    print(f"mcu {firmware} node {node_id} on {bus_conn} "
+          f"({'lockstep' if lockstep else f'{1 / period_s:.0f} Hz real time'})", flush=True)
+    try:
+        stats = runner.run_lockstep() if lockstep else runner.run_realtime(duration_s)
+    finally:
+        runner.close()
+    if stats_path is not None:
+        doc = {**stats.to_json(), "rx_overflow": node.rx_overflow, "malformed": node.malformed,
+               "node_overruns": node.overruns, "cpu_load_pct": node.cpu_load}
+        stats_path.write_text(json.dumps(doc, indent=1))
+    return 0

@@ -1,0 +1,233 @@
+"""The gateway's CAN side: the node registry and request/response over the bus.
+
+Single-threaded by design: :meth:`CanSide.poll` receives and dispatches frames; a request
+(:meth:`CanSide.param_request`, :meth:`CanSide.command`) sends a frame and keeps polling —
+dispatching everything else that arrives meanwhile — until its answer comes or the timeout
+(monotonic clock) passes. No locks, no races between the MAVLink and CAN sides.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from firmware_sim.eeprom import ParamStatus
+from firmware_sim.node import AckResult, Fault, NodeCommand, NodeState
+from hil.errors import PeerTimeoutError
+from hil.protocol.codec import BadFrame, Codec, Frame
+
+__all__ = ["CanSide", "NodeInfo", "ParamEntry"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ParamEntry:
+    """One node parameter as the gateway knows it (raw value, Q fraction bits, MAV type)."""
+
+    name: str
+    index: int
+    ptype: int
+    frac_bits: int
+    raw: int
+
+    @property
+    def value(self) -> float:
+        """Real value (raw · 2^-frac_bits)."""
+        return self.raw / (1 << self.frac_bits) if self.frac_bits >= 0 else float(self.raw)
+
+
+@dataclass
+class NodeInfo:
+    """What the gateway knows of a node."""
+
+    node_id: int
+    state: NodeState = NodeState.BOOT
+    fault: Fault = Fault.NONE
+    cpu_load: int = 0
+    rx_overflow: int = 0
+    overruns: int = 0
+    malformed: int = 0
+    last_seen: float = 0.0
+    params: list[ParamEntry] = field(default_factory=list)
+    params_loaded: bool = False
+    setpoint: int = 0
+    speed: int = 0
+    duty: int = 0
+
+    def param(self, name: str) -> ParamEntry | None:
+        """The parameter called ``name`` (node-local name), or None."""
+        for p in self.params:
+            if p.name == name:
+                return p
+        return None
+
+
+class CanSide:
+    """Node registry and request/response on one bus.
+
+    :param bus: an open python-can bus.
+    :param on_event: called with a text line for the GCS (fault transitions, node found).
+    :param request_timeout_s: how long a request waits for its answer.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        on_event: Callable[[int, str], None] | None = None,
+        request_timeout_s: float = 0.5,
+    ) -> None:
+        self.bus = bus
+        self.codec = Codec()
+        self.nodes: dict[int, NodeInfo] = {}
+        self.on_event = on_event or (lambda severity, text: None)
+        self.request_timeout_s = request_timeout_s
+        self.malformed = 0
+        self.frames_rx = 0
+        self._seq = 0
+        self._pending: deque[Frame] = deque()
+        self._new_nodes: deque[int] = deque()
+
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFF
+        return self._seq
+
+    def send(self, name: str, node: int, **signals: int) -> None:
+        """Encode and send one frame."""
+        self.bus.send(self.codec.encode(name, node, **signals))
+
+    # --- receiving --------------------------------------------------------------------------
+    def poll(self, timeout_s: float = 0.0) -> Frame | None:
+        """Receive one frame (waiting up to ``timeout_s``), dispatch it, and return it."""
+        msg = self.bus.recv(timeout=timeout_s)
+        if msg is None:
+            return None
+        self.frames_rx += 1
+        f = self.codec.decode(msg)
+        if isinstance(f, BadFrame):
+            self.malformed += 1
+            return None
+        self._dispatch(f)
+        return f
+
+    def _dispatch(self, f: Frame) -> None:
+        if f.node == 0:
+            return
+        info = self.nodes.get(f.node)
+        if f.name == "NODE_STATUS":
+            if info is None:
+                info = self.nodes[f.node] = NodeInfo(f.node)
+                self._new_nodes.append(f.node)
+                self.on_event(6, f"node {f.node} online")
+            state, fault = NodeState(f["state"]), Fault(f["fault"])
+            if fault & ~info.fault:
+                names = ", ".join(x.name.lower().replace("_", " ") for x in Fault
+                                  if x and fault & x and not info.fault & x)
+                self.on_event(2, f"node {f.node} FAULT: {names}")
+            info.state, info.fault = state, fault
+            info.cpu_load, info.rx_overflow = f["cpu_load"], f["rx_overflow"]
+            info.overruns, info.malformed = f["overruns"], f["malformed"]
+            info.last_seen = time.monotonic()
+        elif info is None:
+            return
+        elif f.name == "MOTOR_TLM":
+            info.setpoint, info.speed, info.duty = f["setpoint"], f["speed"], f["duty"]
+            info.last_seen = time.monotonic()
+
+    def take_new_nodes(self) -> list[int]:
+        """Nodes seen for the first time since the last call."""
+        out = list(self._new_nodes)
+        self._new_nodes.clear()
+        return out
+
+    def _await(self, pred: Callable[[Frame], bool], what: str) -> Frame:
+        deadline = time.monotonic() + self.request_timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise PeerTimeoutError(f"no {what} within {self.request_timeout_s} s")
+            f = self.poll(min(remaining, 0.05))
+            if f is not None and pred(f):
+                return f
+
+    # --- requests -------------------------------------------------------------------------
+    def param_request(self, node: int, op: int, index: int, value: int = 0) -> Frame:
+        """Send PARAM_REQ and return the node's PARAM_RESP.
+
+        :raises PeerTimeoutError: no answer in time.
+        """
+        self.send("PARAM_REQ", node, op=op, index=index, seq=self._next_seq(), value=value)
+        return self._await(
+            lambda f: f.name == "PARAM_RESP" and f.node == node and f["index"] == index,
+            f"PARAM_RESP from node {node} index {index}",
+        )
+
+    def load_params(self, node: int) -> list[ParamEntry]:
+        """Fetch the whole parameter table (names, types, values) of ``node``."""
+        info = self.nodes.setdefault(node, NodeInfo(node))
+        entries: list[ParamEntry] = []
+        index, count = 0, 1
+        while index < count:
+            parts: dict[int, bytes] = {}
+            self.send("PARAM_REQ", node, op=2, index=index, seq=self._next_seq(), value=0)
+
+            def is_answer(f: Frame, i: int = index) -> bool:
+                if f.node != node or f["index"] != i:
+                    return False
+                if f.name == "PARAM_NAME":
+                    parts[f["part"]] = bytes(f[f"c{k}"] for k in range(6))
+                    return False
+                return f.name == "PARAM_RESP"
+
+            resp = self._await(is_answer, f"parameter {index} of node {node}")
+            if resp["status"] != ParamStatus.OK:
+                break
+            count = resp["count"]
+            name = b"".join(parts.get(k, b"") for k in range(3)).split(b"\0", 1)[0]
+            entries.append(ParamEntry(name.decode("ascii", "replace"), index, resp["ptype"],
+                                      resp["frac_bits"], resp["value"]))
+            index += 1
+        info.params = entries
+        info.params_loaded = True
+        return entries
+
+    def param_write(self, node: int, index: int, raw: int) -> tuple[int, int]:
+        """Write a parameter; returns (status, value now stored) from the node's answer."""
+        resp = self.param_request(node, 1, index, raw)
+        info = self.nodes.get(node)
+        if info is not None and index < len(info.params):
+            info.params[index].raw = resp["value"]
+        return resp["status"], resp["value"]
+
+    def command(self, node: int, command: int, arg: int = 0) -> AckResult:
+        """Send NODE_CMD and return the node's CMD_ACK result."""
+        seq = self._next_seq()
+        self.send("NODE_CMD", node, command=command, seq=seq, arg=arg)
+        f = self._await(
+            lambda f: f.name == "CMD_ACK" and f.node == node and f["seq"] == seq
+            and f["command"] == command,
+            f"CMD_ACK from node {node}",
+        )
+        return AckResult(f["result"])
+
+    def setpoint(self, node: int, setpoint: int, *, ack: bool = True) -> AckResult | None:
+        """Send a speed setpoint (counts/tick); with ``ack`` wait for the node's CMD_ACK."""
+        seq = self._next_seq()
+        self.send("MOTOR_SETPOINT", node, setpoint=setpoint, seq=seq, ack_req=int(ack))
+        info = self.nodes.get(node)
+        if info is not None:
+            info.setpoint = setpoint
+        if not ack:
+            return None
+        f = self._await(
+            lambda f: f.name == "CMD_ACK" and f.node == node and f["seq"] == seq
+            and f["command"] == NodeCommand.SETPOINT,
+            f"setpoint ack from node {node}",
+        )
+        return AckResult(f["result"])

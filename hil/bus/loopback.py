@@ -1,0 +1,709 @@
+"""hilbus: a fast inter-process CAN bus on one machine, as a python-can interface plugin.
+
+Registered by the ``can.interface`` entry point ``hilbus``, so anyone can write
+``can.Bus(interface="hilbus", channel="NAME")`` once a hub serves ``NAME``.
+
+Design
+------
+A **hub** process owns the channel: it binds a Unix datagram socket ``hub.sock`` in a
+per-channel directory ``<runtime dir>/hilbus-<uid>/<channel>/`` and holds ``hub.lock`` (an
+``flock``) for its lifetime. Every :class:`LoopbackBus` registers with the hub and gets a
+client id. A sent frame goes to the hub; the hub stamps it with the next **global sequence
+number** and forwards it, in that order, to *every* client — the sender included (the sender
+drops its own echo unless ``receive_own_messages``). One hub thread assigns the numbers, so every
+receiver sees all frames in one total order, as arbitration gives on a real bus; that makes
+lockstep simulations deterministic.
+
+No silent loss:
+
+- sender → hub: a blocking datagram send, i.e. **back-pressure** (``send(timeout=...)`` raises
+  :class:`can.CanOperationError` when the hub could not take the frame in time);
+- hub → receiver: the kernel queue of a Unix datagram socket is short (``max_dgram_qlen``,
+  10 datagrams by default), so the hub keeps a bounded queue per receiver (``queue_frames``,
+  frames). A receiver that does not keep up — like a CAN controller with a full RX FIFO — loses
+  frames, and **counts every one**: the receiver sees gaps in the sequence numbers, and the hub
+  sends a ``SYNC`` after tail drops. The count is :attr:`LoopbackBus.dropped` (frames).
+
+Only Unix sockets are used; nothing listens on a network address.
+
+Timestamps of received messages are ``time.monotonic_ns() / 1e9`` (s, the system-wide monotonic
+clock, so they can be compared between processes on this machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import errno
+import fcntl
+import logging
+import os
+import re
+import secrets
+import select
+import selectors
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import can
+from can import CanProtocol
+
+from hil.errors import BusError, BusTimeoutError, ConfigError
+
+__all__ = [
+    "DEFAULT_QUEUE_FRAMES",
+    "Hub",
+    "HubProcess",
+    "LoopbackBus",
+    "channel_dir",
+    "serve_hub",
+]
+
+log = logging.getLogger(__name__)
+
+#: Default per-receiver queue in the hub, frames.
+DEFAULT_QUEUE_FRAMES = 65536
+
+_CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+# Wire format (native to this machine; both ends are on it).
+# FRAME: type, flags, length, pad, arbitration_id, global seq, sender id, frames the hub dropped
+# for this receiver so far, sender's monotonic ns, data.
+_FRAME = struct.Struct("<BBBxIQIIq")
+_SEQ = struct.Struct("<Q")
+_SEQ_OFFSET = 8
+_DROPPED = struct.Struct("<I")
+_DROPPED_OFFSET = 20
+# Control: type, pad, id (HELLO: flags), seq / drop count (+ a socket path for HELLO).
+_CTRL = struct.Struct("<BxxxIQ")
+
+_T_FRAME = 1
+_T_HELLO = 2
+_T_WELCOME = 3
+_T_BYE = 4
+_T_SYNC = 5
+
+_F_EXTENDED = 0x01
+_F_REMOTE = 0x02
+_F_ERROR = 0x04
+_F_FD = 0x08
+_F_BRS = 0x10
+_F_ESI = 0x20
+
+_HELLO_OWN = 0x01
+
+_MAX_DGRAM = _FRAME.size + 64
+
+
+def channel_dir(channel: str, runtime_dir: str | os.PathLike[str] | None = None) -> Path:
+    """The directory holding a channel's hub socket.
+
+    ``runtime_dir`` defaults to ``$HIL_RUNTIME_DIR``, then ``$XDG_RUNTIME_DIR``, then the
+    system temporary directory; the channel lives in ``<it>/hilbus-<uid>/<channel>/``.
+
+    :raises ConfigError: the channel name is not 1–64 characters of ``[A-Za-z0-9_.-]``.
+    """
+    if not _CHANNEL_RE.match(channel):
+        raise ConfigError(
+            f"hilbus channel {channel!r} must be 1-64 characters of letters, digits, '_.-'"
+        )
+    base = (
+        runtime_dir
+        or os.environ.get("HIL_RUNTIME_DIR")
+        or os.environ.get("XDG_RUNTIME_DIR")
+        or tempfile.gettempdir()
+    )
+    return Path(base).resolve() / f"hilbus-{os.getuid()}" / channel
+
+
+def _encode(msg: can.Message, sender: int) -> bytes:
+    flags = (
+        (_F_EXTENDED if msg.is_extended_id else 0)
+        | (_F_REMOTE if msg.is_remote_frame else 0)
+        | (_F_ERROR if msg.is_error_frame else 0)
+        | (_F_FD if msg.is_fd else 0)
+        | (_F_BRS if msg.bitrate_switch else 0)
+        | (_F_ESI if msg.error_state_indicator else 0)
+    )
+    data = bytes(msg.data) if msg.data is not None else b""
+    limit = 64 if msg.is_fd else 8
+    if len(data) > limit:
+        raise ValueError(f"{len(data)} data bytes exceed the {limit}-byte limit of this frame")
+    length = msg.dlc if msg.is_remote_frame else len(data)
+    return (
+        _FRAME.pack(
+            _T_FRAME, flags, length, msg.arbitration_id, 0, sender, 0, time.monotonic_ns()
+        )
+        + data
+    )
+
+
+# --------------------------------------------------------------------------------------- hub
+
+
+@dataclass
+class _Client:
+    cid: int
+    path: str
+    sock: socket.socket
+    own: bool
+    pending: collections.deque[bytes] = field(default_factory=collections.deque)
+    dropped: int = 0
+    sync_due: bool = False
+    watching: bool = False
+
+
+class Hub:
+    """The sequencer of one hilbus channel (run it in its own process: :func:`serve_hub`).
+
+    :param channel: channel name.
+    :param runtime_dir: base directory (see :func:`channel_dir`).
+    :param queue_frames: bound of the hub's queue per receiver, frames; beyond it frames for
+        that receiver are dropped and counted.
+    :raises BusError: another hub already serves the channel, or the socket cannot be bound.
+    """
+
+    def __init__(
+        self,
+        channel: str,
+        *,
+        runtime_dir: str | os.PathLike[str] | None = None,
+        queue_frames: int = DEFAULT_QUEUE_FRAMES,
+    ) -> None:
+        if queue_frames < 1:
+            raise ConfigError(f"queue_frames must be >= 1, got {queue_frames}")
+        self.channel = channel
+        self.dir = channel_dir(channel, runtime_dir)
+        self.queue_frames = queue_frames
+        self.seq = 0
+        self.frames = 0
+        self._next_id = 1
+        self._clients: dict[int, _Client] = {}
+        self.dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+        self._lock_fd = os.open(self.dir / "hub.lock", os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(self._lock_fd)
+            raise BusError(f"a hilbus hub already serves channel {channel!r} ({self.dir})") from exc
+        os.ftruncate(self._lock_fd, 0)
+        os.write(self._lock_fd, f"{os.getpid()}\n".encode())
+        self.path = str(self.dir / "hub.sock")
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)  # stale: we hold the lock, so no live hub owns it
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind(self.path)
+        except OSError as exc:
+            self._sock.close()
+            os.close(self._lock_fd)
+            raise BusError(f"cannot bind hilbus hub socket {self.path}: {exc}") from exc
+        self._sock.setblocking(False)
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(self._sock, selectors.EVENT_READ, None)
+        self._closed = False
+
+    @property
+    def clients(self) -> int:
+        """Number of registered buses."""
+        return len(self._clients)
+
+    def run(self, should_stop: Callable[[], bool], poll_s: float = 0.2) -> None:
+        """Serve until ``should_stop()`` is true (checked at least every ``poll_s`` s)."""
+        while not should_stop():
+            for key, _ in self._sel.select(timeout=poll_s):
+                if key.data is None:
+                    self._drain_input()
+                else:
+                    self._flush(key.data)
+
+    def _drain_input(self) -> None:
+        for _ in range(256):
+            try:
+                data = self._sock.recv(4096)
+            except BlockingIOError:
+                return
+            if not data:
+                continue
+            kind = data[0]
+            if kind == _T_FRAME and len(data) >= _FRAME.size:
+                self._broadcast(data)
+            elif kind == _T_HELLO and len(data) > _CTRL.size:
+                flags = _CTRL.unpack_from(data)[1]
+                self._hello(data[_CTRL.size :].decode("utf-8", "replace"), bool(flags & _HELLO_OWN))
+            elif kind == _T_BYE and len(data) >= _CTRL.size:
+                self._remove(_CTRL.unpack_from(data)[1], unlink=False)
+
+    def _hello(self, path: str, own: bool) -> None:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        try:
+            sock.connect(path)
+        except OSError as exc:
+            log.warning("hilbus: cannot reach new client at %s: %s", path, exc)
+            sock.close()
+            return
+        sock.setblocking(False)
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        cid = self._next_id
+        self._next_id += 1
+        client = _Client(cid, path, sock, own)
+        self._clients[cid] = client
+        self._send(client, _CTRL.pack(_T_WELCOME, cid, self.seq))
+
+    def _broadcast(self, data: bytes) -> None:
+        self.seq += 1
+        self.frames += 1
+        buf = bytearray(data)
+        _SEQ.pack_into(buf, _SEQ_OFFSET, self.seq)
+        sender = _FRAME.unpack_from(buf)[6]
+        out = bytes(buf)
+        for client in list(self._clients.values()):
+            if client.cid == sender and not client.own:
+                continue
+            if len(client.pending) >= self.queue_frames:
+                client.dropped += 1
+                client.sync_due = True
+            elif client.dropped:
+                _DROPPED.pack_into(buf, _DROPPED_OFFSET, client.dropped & 0xFFFFFFFF)
+                self._send(client, bytes(buf))
+            else:
+                self._send(client, out)
+
+    def _send(self, client: _Client, out: bytes) -> None:
+        if client.pending:
+            client.pending.append(out)
+            return
+        try:
+            client.sock.send(out)
+        except BlockingIOError:
+            client.pending.append(out)
+            self._watch(client, True)
+        except OSError:
+            self._remove(client.cid, unlink=True)
+
+    def _flush(self, client: _Client) -> None:
+        try:
+            while client.pending:
+                client.sock.send(client.pending[0])
+                client.pending.popleft()
+            if client.sync_due:  # tell the receiver about drops after its last frame
+                client.sock.send(_CTRL.pack(_T_SYNC, client.cid, client.dropped))
+                client.sync_due = False
+        except BlockingIOError:
+            return
+        except OSError:
+            self._remove(client.cid, unlink=True)
+            return
+        self._watch(client, False)
+
+    def _watch(self, client: _Client, on: bool) -> None:
+        if on and not client.watching:
+            self._sel.register(client.sock, selectors.EVENT_WRITE, client)
+        elif not on and client.watching:
+            self._sel.unregister(client.sock)
+        client.watching = on
+
+    def _remove(self, cid: int, *, unlink: bool) -> None:
+        client = self._clients.pop(cid, None)
+        if client is None:
+            return
+        if client.watching:
+            self._sel.unregister(client.sock)
+        client.sock.close()
+        if unlink:  # the client died without saying BYE: clean its socket file
+            with contextlib.suppress(OSError):
+                os.unlink(client.path)
+
+    def close(self) -> None:
+        """Close every socket and remove the hub's files. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for cid in list(self._clients):
+            self._remove(cid, unlink=False)
+        self._sel.close()
+        self._sock.close()
+        with contextlib.suppress(OSError):
+            os.unlink(self.path)
+        os.close(self._lock_fd)
+
+    def __enter__(self) -> Hub:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def serve_hub(
+    channel: str,
+    *,
+    runtime_dir: str | os.PathLike[str] | None = None,
+    queue_frames: int = DEFAULT_QUEUE_FRAMES,
+) -> None:
+    """Run the hub of ``channel`` in this process until SIGTERM/SIGINT.
+
+    Prints ``hilbus hub listening on hilbus:NAME (PATH)`` once clients can connect.
+
+    :raises BusError: another hub serves the channel, or the socket cannot be bound.
+    """
+    stop = threading.Event()
+
+    def _stop(signum: int, frame: object) -> None:
+        stop.set()
+
+    old_term = signal.signal(signal.SIGTERM, _stop)
+    old_int = signal.signal(signal.SIGINT, _stop)
+    try:
+        with Hub(channel, runtime_dir=runtime_dir, queue_frames=queue_frames) as hub:
+            print(f"hilbus hub listening on hilbus:{channel} ({hub.path})", flush=True)
+            hub.run(stop.is_set)
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+
+
+# --------------------------------------------------------------------------------------- bus
+
+
+class LoopbackBus(can.BusABC):
+    """A python-can bus on a hilbus channel (the hub must be running: :class:`HubProcess`).
+
+    :param channel: channel name (1–64 of ``[A-Za-z0-9_.-]``).
+    :param receive_own_messages: also receive the frames this bus sends (``is_rx=False``), in
+        their place in the global order.
+    :param fd: accept CAN FD frames (64 data bytes); the bus itself always carries them.
+    :param runtime_dir: base directory of the channel (see :func:`channel_dir`).
+    :param connect_timeout: time to wait for the hub's answer, s.
+    :raises can.CanInitializationError: no hub serves the channel (also a cause of
+        :class:`hil.errors.BusError` when opened through :func:`hil.bus.open_bus`).
+    """
+
+    def __init__(
+        self,
+        channel: Any = "hil",
+        can_filters: can.typechecking.CanFilters | None = None,
+        *,
+        receive_own_messages: bool = False,
+        fd: bool = True,
+        runtime_dir: str | os.PathLike[str] | None = None,
+        connect_timeout: float = 2.0,
+        **kwargs: Any,
+    ) -> None:
+        name = str(channel)
+        try:
+            self._dir = channel_dir(name, runtime_dir)
+        except ConfigError as exc:
+            raise can.CanInitializationError(str(exc)) from exc
+        self.channel = name
+        self.channel_info = f"hilbus channel {name} ({self._dir})"
+        self.receive_own_messages = receive_own_messages
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._fd = fd
+        #: Frames this bus lost because it did not read fast enough (counted, never silent).
+        self.dropped = 0
+        #: Global sequence number of the last frame this bus received (1, 2, ... per channel).
+        self.last_seq = 0
+        self._id = 0
+        self._closed = False
+        self._tx_lock = threading.Lock()
+        hub_path = str(self._dir / "hub.sock")
+        self._rx_path = str(self._dir / f"c-{os.getpid()}-{secrets.token_hex(4)}.sock")
+        self._rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._tx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        try:
+            try:
+                self._rx.bind(self._rx_path)
+                self._tx.connect(hub_path)
+            except OSError as exc:
+                raise can.CanInitializationError(
+                    f"no hilbus hub serves channel {name!r} ({hub_path}: {exc.strerror}); "
+                    f"start one with `python -m hil.bus.loopback {name}` "
+                    "(or HubProcess, `hil bus --kind hilbus`)",
+                    error_code=exc.errno,
+                ) from exc
+            with contextlib.suppress(OSError):
+                self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            self._rx.settimeout(connect_timeout)
+            self._tx.settimeout(connect_timeout)
+            try:
+                hello = _CTRL.pack(_T_HELLO, _HELLO_OWN if receive_own_messages else 0, 0)
+                self._tx.send(hello + self._rx_path.encode())
+                reply = self._rx.recv(_MAX_DGRAM)
+            except OSError as exc:  # socket.timeout is an OSError
+                raise can.CanInitializationError(
+                    f"hilbus hub of channel {name!r} did not answer within {connect_timeout} s"
+                ) from exc
+            if len(reply) < _CTRL.size or reply[0] != _T_WELCOME:
+                raise can.CanInitializationError(f"unexpected hello reply from hilbus hub {name}")
+            _, self._id, self.last_seq = _CTRL.unpack_from(reply)
+            self._rx.setblocking(False)
+            self._tx.setblocking(False)
+        except BaseException:
+            self._close_sockets()
+            raise
+        super().__init__(channel=name, can_filters=can_filters, **kwargs)
+
+    @property
+    def client_id(self) -> int:
+        """The id the hub gave this bus."""
+        return self._id
+
+    def fileno(self) -> int:
+        """The receiving socket's descriptor (for :class:`can.Notifier` / asyncio)."""
+        return self._rx.fileno()
+
+    def _decode(self, data: bytes) -> can.Message | None:
+        kind = data[0]
+        if kind == _T_SYNC and len(data) >= _CTRL.size:
+            self.dropped = _CTRL.unpack_from(data)[2]
+            return None
+        if kind != _T_FRAME or len(data) < _FRAME.size:
+            return None
+        _, flags, length, arb, self.last_seq, sender, dropped, _ = _FRAME.unpack_from(data)
+        if dropped:
+            self.dropped = dropped
+        own = sender == self._id
+        if own and not self.receive_own_messages:
+            return None
+        is_fd = bool(flags & _F_FD)
+        if is_fd and not self._fd:
+            return None
+        remote = bool(flags & _F_REMOTE)
+        return can.Message(
+            timestamp=time.monotonic_ns() / 1e9,
+            arbitration_id=arb,
+            is_extended_id=bool(flags & _F_EXTENDED),
+            is_remote_frame=remote,
+            is_error_frame=bool(flags & _F_ERROR),
+            is_fd=is_fd,
+            bitrate_switch=bool(flags & _F_BRS),
+            error_state_indicator=bool(flags & _F_ESI),
+            dlc=length if remote else None,
+            data=None if remote else data[_FRAME.size :],
+            channel=self.channel,
+            is_rx=not own,
+            check=False,
+        )
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._closed:
+            raise can.CanOperationError("hilbus bus is shut down")
+        deadline = None if timeout is None else time.monotonic_ns() + int(timeout * 1e9)
+        while True:
+            try:
+                data = self._rx.recv(_MAX_DGRAM)
+            except BlockingIOError:
+                left = None if deadline is None else (deadline - time.monotonic_ns()) / 1e9
+                if left is not None and left <= 0:
+                    return None, False
+                try:
+                    ready = select.select([self._rx], [], [], left)[0]
+                except (OSError, ValueError) as exc:
+                    raise can.CanOperationError(f"hilbus receive failed: {exc}") from exc
+                if not ready and left is not None:
+                    return None, False
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"hilbus receive failed: {exc}") from exc
+            msg = self._decode(data)
+            if msg is not None:
+                return msg, False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` to every bus on the channel (blocks while the hub is busy).
+
+        :param timeout: longest wait for the hub to take the frame, s (None = forever).
+        :raises can.CanOperationError: the hub is gone, the wait timed out, or the frame is
+            invalid (FD frame on a non-FD bus, too many bytes).
+        """
+        if self._closed:
+            raise can.CanOperationError("hilbus bus is shut down")
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError("CAN FD frame on a bus opened with fd=False")
+        try:
+            data = _encode(msg, self._id)
+        except ValueError as exc:
+            raise can.CanOperationError(str(exc)) from exc
+        deadline = None if timeout is None else time.monotonic_ns() + int(timeout * 1e9)
+        with self._tx_lock:
+            while True:
+                try:
+                    self._tx.send(data)
+                    return
+                except BlockingIOError:
+                    left = None if deadline is None else (deadline - time.monotonic_ns()) / 1e9
+                    if left is not None and left <= 0:
+                        raise can.CanOperationError(
+                            f"hilbus hub did not take the frame within {timeout} s",
+                            error_code=errno.EAGAIN,
+                        ) from None
+                    select.select([], [self._tx], [], left)
+                except OSError as exc:
+                    raise can.CanOperationError(
+                        f"hilbus hub of channel {self.channel!r} is gone: {exc}",
+                        error_code=exc.errno,
+                    ) from exc
+
+    def _close_sockets(self) -> None:
+        self._rx.close()
+        self._tx.close()
+        with contextlib.suppress(OSError):
+            os.unlink(self._rx_path)
+
+    def shutdown(self) -> None:
+        """Leave the channel and close the sockets. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(OSError):
+            self._tx.send(_CTRL.pack(_T_BYE, self._id, 0))
+        self._close_sockets()
+        super().shutdown()
+
+
+# ------------------------------------------------------------------------------ hub process
+
+
+def _hub_answers(channel: str, runtime_dir: str | os.PathLike[str] | None, timeout: float) -> bool:
+    try:
+        bus = LoopbackBus(channel, runtime_dir=runtime_dir, connect_timeout=timeout)
+    except can.CanInitializationError:
+        return False
+    bus.shutdown()
+    return True
+
+
+class HubProcess:
+    """The hub of one channel as a child process, started and waited for; a context manager.
+
+    ``conn`` is the connection string clients use (``hilbus:NAME``).
+
+    :param channel: channel name; default a fresh ``hil-<random>``.
+    :param runtime_dir: base directory (see :func:`channel_dir`); passed to the child.
+    :param queue_frames: per-receiver queue bound in the hub, frames.
+    :param log_path: file for the hub's output (default: discarded).
+    :param start_timeout_s: longest wait for the hub to answer, s.
+    """
+
+    def __init__(
+        self,
+        channel: str | None = None,
+        *,
+        runtime_dir: str | os.PathLike[str] | None = None,
+        queue_frames: int = DEFAULT_QUEUE_FRAMES,
+        log_path: Path | None = None,
+        start_timeout_s: float = 15.0,
+    ) -> None:
+        self.channel = channel or f"hil-{secrets.token_hex(4)}"
+        channel_dir(self.channel, runtime_dir)  # validates the name now
+        self.runtime_dir = str(runtime_dir) if runtime_dir is not None else None
+        self.queue_frames = queue_frames
+        self.conn = f"hilbus:{self.channel}"
+        self._log_path = log_path
+        self._timeout = start_timeout_s
+        self._proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def pid(self) -> int | None:
+        """PID of the hub process, once started."""
+        return self._proc.pid if self._proc else None
+
+    def _owns_lock(self) -> bool:
+        lock = channel_dir(self.channel, self.runtime_dir) / "hub.lock"
+        try:
+            return self._proc is not None and lock.read_text().strip() == str(self._proc.pid)
+        except OSError:
+            return False
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``can.Bus`` to reach this hub."""
+        kw: dict[str, Any] = {"interface": "hilbus", "channel": self.channel}
+        if self.runtime_dir is not None:
+            kw["runtime_dir"] = self.runtime_dir
+        return kw
+
+    def start(self) -> HubProcess:
+        """Start the hub and wait until it answers.
+
+        :raises BusTimeoutError: it did not answer in time.
+        :raises BusError: the process exited during start-up (e.g. a hub already runs).
+        """
+        cmd = [sys.executable, "-m", "hil.bus.loopback", self.channel,
+               "--queue-frames", str(self.queue_frames)]
+        if self.runtime_dir is not None:
+            cmd += ["--runtime-dir", self.runtime_dir]
+        out = open(self._log_path, "ab") if self._log_path else subprocess.DEVNULL  # noqa: SIM115
+        try:
+            # its own session: a Ctrl-C at the terminal reaches the parent, which closes the hub
+            self._proc = subprocess.Popen(
+                cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+            )
+        finally:
+            if self._log_path and not isinstance(out, int):
+                out.close()
+        deadline = time.monotonic() + self._timeout
+        while time.monotonic() < deadline:
+            code = self._proc.poll()
+            if code is not None:
+                self._proc = None
+                raise BusError(f"hilbus hub {self.channel} exited with code {code} at start-up")
+            if self._owns_lock() and _hub_answers(self.channel, self.runtime_dir, 0.2):
+                return self
+            time.sleep(0.02)
+        self.close()
+        raise BusTimeoutError(f"hilbus hub {self.channel} did not answer within {self._timeout} s")
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """SIGTERM, wait, then SIGKILL if needed. Idempotent."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def __enter__(self) -> HubProcess:
+        return self.start()
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hil.bus.loopback CHANNEL``: run a hub in the foreground."""
+    p = argparse.ArgumentParser(prog="python -m hil.bus.loopback", description=main.__doc__)
+    p.add_argument("channel")
+    p.add_argument("--runtime-dir", default=None)
+    p.add_argument("--queue-frames", type=int, default=DEFAULT_QUEUE_FRAMES)
+    args = p.parse_args(argv)
+    try:
+        serve_hub(args.channel, runtime_dir=args.runtime_dir, queue_frames=args.queue_frames)
+    except (BusError, ConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,279 @@
+"""The ``hil`` command: run scenarios, or each part of the rig on its own.
+
+Errors are one line on stderr and a non-zero exit: 2 for bad input (configuration, usage),
+1 for a run whose checks failed, 3 for a failure of the rig (a process died, a peer timed out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import signal
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import FrameType
+
+from hil.errors import ConfigError, HilError
+
+__all__ = ["main"]
+
+# Optional subcommand providers: module → function adding its subparser. A provider that
+# fails to import becomes a command that reports why (cantools' pattern), instead of breaking
+# the whole CLI.
+_PROVIDERS = (
+    "hil.bench.cli",
+    "controllers.fixedpoint.report",
+    "hil.vm.cli",
+)
+
+
+def _positive(kind: Callable[[str], float]) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return v
+
+    return parse
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("run", help="run a scenario end to end and write a run directory",
+                       description="Start bus, plant, MCU nodes and gateway as processes, act "
+                       "as the ground station along the scenario's timeline, write the run "
+                       "directory (can.log, gateway.tlog, timeseries.csv, metrics.json, "
+                       "report.png) and print it as the last line. Exit 1 when a check fails.")
+    p.add_argument("scenario", help="scenario file, or a shipped name (e.g. os4_motor_step)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep",
+                   help="deterministic: the plant steps only when the actuators answered")
+    g.add_argument("--realtime", dest="mode", action="store_const", const="realtime",
+                   help="every process paces itself on the monotonic clock")
+    p.add_argument("--out", type=Path, help="run directory (default ./runs/NAME-TIME)")
+    p.add_argument("--bus", help="bus connection string (default: socketcan:vcan0 if present, "
+                   "else a python-can-remote relay on 127.0.0.1); env HIL_BUS")
+    p.add_argument("--mavlink", help="gateway MAVLink endpoint (default udpin:127.0.0.1:FREE); "
+                   "env HIL_MAVLINK")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    from hil.orchestrator import run_scenario
+    from hil.scenario import load_scenario, resolve_settings
+
+    sc = load_scenario(a.scenario)
+    settings = resolve_settings(sc, cli={"mode": a.mode, "bus": a.bus, "mavlink": a.mavlink})
+    if not a.quiet:
+        print(f"scenario {sc.name}: {sc.duration_s:g} s at {sc.rate_hz:g} Hz, {settings.mode}, "
+              f"{len(sc.nodes)} node(s), plant {sc.plant_model}", flush=True)
+    res = run_scenario(sc, settings, a.out, progress=not a.quiet)
+    m = res.metrics
+    if not a.quiet:
+        for name, c in m["checks"].items():
+            v = c["value"]
+            vs = "never" if v is None else f"{v:.4g}"
+            print(f"  check {name:26s} {vs:>9s}  limit {c['limit']:g}  "
+                  f"{'ok' if c['pass'] else 'FAIL'}")
+        print(f"  wall {m['run'].get('wall_s', 0):.2f} s for {sc.duration_s:g} s simulated; "
+              f"{m['run']['frames_logged']} CAN frames logged")
+        print("PASS" if res.passed else "FAIL")
+    print(res.out_dir)
+    return 0 if res.passed else 1
+
+
+def _add_up(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("up", help="start the rig in real time for a ground station",
+                       description="Start bus, plant, nodes and gateway in real time and keep "
+                       "them running until Ctrl-C/SIGTERM; attach QGroundControl or MAVProxy to "
+                       "the printed endpoint.")
+    p.add_argument("scenario")
+    p.add_argument("--bus")
+    p.add_argument("--mavlink", default=None,
+                   help="gateway endpoint (default udpin:127.0.0.1:14550)")
+    p.add_argument("--out", type=Path)
+    p.set_defaults(func=_cmd_up)
+
+
+def _cmd_up(a: argparse.Namespace) -> int:
+    from hil.orchestrator import Rig, default_out_dir
+    from hil.plant_node import FREE_RUN, SimCommand
+    from hil.scenario import load_scenario, resolve_settings
+
+    sc = load_scenario(a.scenario)
+    settings = resolve_settings(sc, cli={"mode": "realtime", "bus": a.bus,
+                                         "mavlink": a.mavlink or "udpin:127.0.0.1:14550"})
+    rig = Rig(sc, settings, a.out or default_out_dir(sc), lockstep=False)
+    stop = False
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        rig.start(with_gcs=False)
+        rig.sim(SimCommand.RUN_UNTIL, FREE_RUN)
+        print(f"rig up: bus {rig.bus_conn}; gateway MAVLink {rig.gateway_conn} "
+              f"(e.g. mavproxy.py --master={rig.gateway_conn.replace('udpin', 'udpout')}); "
+              "Ctrl-C stops", flush=True)
+        while not stop:
+            rig.procs.check()
+            time.sleep(0.2)
+    finally:
+        rig.close()
+    print(rig.out)
+    return 0
+
+
+def _add_bus(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("bus", help="run the python-can-remote relay (a software CAN bus)",
+                       description="Relay CAN frames among WebSocket clients like a real bus; "
+                       "clients connect with remote:ws://HOST:PORT/.")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=54701, help="TCP port (default 54701)")
+    p.set_defaults(func=_cmd_bus)
+
+
+def _cmd_bus(a: argparse.Namespace) -> int:
+    from hil.bus.relay import serve
+
+    serve(a.host, a.port)
+    return 0
+
+
+def _add_plant(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from hil.plants.base import PLANTS
+
+    p = sub.add_parser("plant", help="run a plant model on the bus")
+    p.add_argument("--model", required=True, choices=sorted(PLANTS), help="plant model")
+    p.add_argument("--params", default="{}", help="model parameters as JSON (SI units)")
+    p.add_argument("--bus", required=True, help="bus connection string")
+    p.add_argument("--rate", type=_positive(float), default=1000.0,
+                   help="sample rate, Hz (default 1000)")
+    p.add_argument("--lockstep", action="store_true", help="step on SIM_CONTROL commands")
+    p.add_argument("--autostart", action="store_true",
+                   help="real time: start at once instead of waiting for SIM_CONTROL")
+    p.add_argument("--duration", type=_positive(float), help="real time: stop after N s")
+    p.add_argument("--record", type=Path, help="CSV of the true signals, one row per step")
+    p.set_defaults(func=_cmd_plant)
+
+
+def _cmd_plant(a: argparse.Namespace) -> int:
+    from hil.plant_node import main_plant
+    from hil.plants.base import make_plant
+
+    try:
+        params = json.loads(a.params)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--params: not JSON: {exc}") from None
+    if not isinstance(params, dict):
+        raise ConfigError("--params must be a JSON object")
+    model = make_plant(a.model, params)
+    return main_plant(model, a.bus, period_s=1.0 / a.rate, lockstep=a.lockstep,
+                      record=a.record, duration_s=a.duration, autostart=a.autostart)
+
+
+def _add_mcu(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from firmware_sim.runner import FIRMWARES
+
+    p = sub.add_parser("mcu", help="run a simulated MCU node on the bus")
+    p.add_argument("--firmware", required=True, choices=sorted(FIRMWARES))
+    p.add_argument("--node", type=int, required=True, help="CAN node ID, 1..15")
+    p.add_argument("--bus", required=True, help="bus connection string")
+    p.add_argument("--rate", type=_positive(float), default=1000.0,
+                   help="control tick rate, Hz (default 1000)")
+    p.add_argument("--lockstep", action="store_true", help="tick on each sensor frame")
+    p.add_argument("--store", type=Path, help="parameter store file (EEPROM), kept across runs")
+    p.add_argument("--plant-timeout", type=_positive(float), default=1.0,
+                   help="lockstep: wall seconds without plant frames before the failsafe")
+    p.add_argument("--stats", type=Path, help="write real-time pacing statistics (JSON) here")
+    p.add_argument("--duration", type=_positive(float), help="real time: stop after N s")
+    p.set_defaults(func=_cmd_mcu)
+
+
+def _cmd_mcu(a: argparse.Namespace) -> int:
+    from firmware_sim.runner import main_node
+
+    if not 1 <= a.node <= 15:
+        raise ConfigError(f"--node must be 1..15, got {a.node}")
+    return main_node(a.firmware, a.node, a.bus, lockstep=a.lockstep, period_s=1.0 / a.rate,
+                     store=a.store, plant_timeout_s=a.plant_timeout, stats_path=a.stats,
+                     duration_s=a.duration)
+
+
+def _add_gateway(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("gateway", help="run the MAVLink ⇄ CAN gateway daemon")
+    p.add_argument("--bus", required=True, help="bus connection string")
+    p.add_argument("--mavlink", default="udpin:127.0.0.1:14550",
+                   help="pymavlink endpoint (default udpin:127.0.0.1:14550)")
+    p.add_argument("--lockstep", action="store_true", help="no wall-clock setpoint keep-alives")
+    p.add_argument("--tlog", type=Path, help="write every MAVLink packet to this .tlog")
+    p.add_argument("--expect-nodes", type=int, default=0,
+                   help="report MAV_STATE_BOOT until this many nodes are found")
+    p.set_defaults(func=_cmd_gateway)
+
+
+def _cmd_gateway(a: argparse.Namespace) -> int:
+    from gateway.daemon import main_gateway
+
+    return main_gateway(a.bus, a.mavlink, lockstep=a.lockstep, tlog=a.tlog,
+                        expect_nodes=a.expect_nodes)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``hil`` argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(prog="hil", description="hilgate: hardware-in-the-loop "
+                                     "firmware gateway (CAN, MAVLink, fixed-point MCU loops)")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_run, _add_up, _add_bus, _add_plant, _add_mcu, _add_gateway):
+        add(sub)
+    for module in _PROVIDERS:
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as exc:
+            name = module.split(".")[1] if module.startswith("hil.") else module.split(".")[-1]
+            if isinstance(exc, ModuleNotFoundError) and exc.name and module.startswith(
+                    exc.name):
+                continue  # provider not installed in this tree
+            p = sub.add_parser(name, help=f"(unavailable: {exc})")
+            p.set_defaults(func=lambda a, e=exc: _unavailable(e))
+            continue
+        mod.add_subparser(sub)
+    return parser
+
+
+def _unavailable(exc: Exception) -> int:
+    raise ConfigError(f"this command is unavailable: {exc}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``hil`` console script."""
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(a.verbose, 2),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return int(a.func(a))
+    except ConfigError as exc:
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return 2
+    except HilError as exc:
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print("hil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""A scripted ground station: what the orchestrator (and tests) use to drive the gateway.
+
+It speaks MAVLink 2 through pymavlink exactly as QGroundControl or MAVProxy would: heartbeat
+as a GCS, PARAM_REQUEST_LIST / READ / SET, COMMAND_LONG with COMMAND_ACK and retries (the
+``confirmation`` field counts them).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mav
+
+from hil.errors import PeerTimeoutError
+from hil.mavlink import connect
+
+__all__ = ["GroundStation"]
+
+
+class GroundStation:
+    """A MAVLink ground station on ``conn`` (e.g. ``udpout:127.0.0.1:14550``)."""
+
+    def __init__(self, conn: str, *, system: int = 255, component: int = 190) -> None:
+        self.conn = connect(conn, system=system, component=component)
+        self.statustexts: list[str] = []
+        self.target_system = 1
+        self.target_component = 1
+        self._next_hb = 0.0
+        self.last_heartbeat: Any = None
+
+    def close(self) -> None:
+        """Close the link (idempotent)."""
+        if self.conn is not None:
+            self.conn.close()
+            self.conn = None  # type: ignore[assignment]
+
+    def _beat(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_hb:
+            self._next_hb = now + 1.0
+            self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                         mav.MAV_STATE_ACTIVE)
+
+    def wait(self, pred: Callable[[Any], bool], timeout_s: float, what: str) -> Any:
+        """Receive until ``pred(msg)``; STATUSTEXTs are collected on the way.
+
+        :raises PeerTimeoutError: nothing matched in ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self._beat()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise PeerTimeoutError(f"ground station: no {what} within {timeout_s} s")
+            msg = self.conn.recv_match(blocking=True, timeout=min(remaining, 0.05))
+            if msg is None:
+                continue
+            mtype = msg.get_type()
+            if mtype == "STATUSTEXT":
+                self.statustexts.append(msg.text)
+            elif mtype == "HEARTBEAT" and msg.get_srcSystem() == self.target_system:
+                self.last_heartbeat = msg
+            if pred(msg):
+                return msg
+
+    def wait_ready(self, timeout_s: float = 20.0) -> Any:
+        """Wait for a vehicle heartbeat whose system_status is past BOOT."""
+        return self.wait(
+            lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == self.target_system
+            and m.system_status != mav.MAV_STATE_BOOT,
+            timeout_s, "ready vehicle heartbeat",
+        )
+
+    def fetch_params(self, timeout_s: float = 10.0) -> dict[str, float]:
+        """PARAM_REQUEST_LIST; returns every parameter (re-requesting missing ones by index)."""
+        self.conn.mav.param_request_list_send(self.target_system, self.target_component)
+        got: dict[int, tuple[str, float]] = {}
+        count = None
+        deadline = time.monotonic() + timeout_s
+        while count is None or len(got) < count:
+            try:
+                m = self.wait(lambda m: m.get_type() == "PARAM_VALUE",
+                              min(1.0, max(0.01, deadline - time.monotonic())), "PARAM_VALUE")
+            except PeerTimeoutError:
+                if time.monotonic() >= deadline:
+                    raise
+                if count is not None:
+                    for i in range(count):
+                        if i not in got:
+                            self.conn.mav.param_request_read_send(
+                                self.target_system, self.target_component, b"", i)
+                continue
+            count = m.param_count
+            got[m.param_index] = (m.param_id, m.param_value)
+        return dict(got.values())
+
+    def read_param(self, name: str, timeout_s: float = 3.0) -> float:
+        """PARAM_REQUEST_READ by name; the value from the answering PARAM_VALUE."""
+        self.conn.mav.param_request_read_send(self.target_system, self.target_component,
+                                              name.encode(), -1)
+        m = self.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name,
+                      timeout_s, f"PARAM_VALUE {name}")
+        return float(m.param_value)
+
+    def set_param(self, name: str, value: float, timeout_s: float = 3.0) -> float:
+        """PARAM_SET; returns the value the vehicle reports as stored (old one if refused)."""
+        self.conn.mav.param_set_send(self.target_system, self.target_component, name.encode(),
+                                     float(value), mav.MAV_PARAM_TYPE_REAL32)
+        m = self.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name,
+                      timeout_s, f"PARAM_VALUE {name}")
+        return float(m.param_value)
+
+    def command(self, command: int, *params: float, timeout_s: float = 2.0,
+                retries: int = 3) -> int:
+        """COMMAND_LONG with retries (``confirmation`` 0, 1, ...); returns the MAV_RESULT."""
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        for confirmation in range(retries):
+            self.conn.mav.command_long_send(self.target_system, self.target_component, command,
+                                            confirmation, *p)
+            try:
+                ack = self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command,
+                                timeout_s, f"COMMAND_ACK {command}")
+            except PeerTimeoutError:
+                continue
+            return int(ack.result)
+        raise PeerTimeoutError(f"no COMMAND_ACK for command {command} after {retries} tries")
+
+    def arm(self, arm: bool = True) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM."""
+        return self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
+
+    def motor_test(self, node: int, percent: float, timeout_s: float = 0.0) -> int:
+        """MAV_CMD_DO_MOTOR_TEST with MOTOR_TEST_THROTTLE_PERCENT (a speed setpoint)."""
+        return self.command(mav.MAV_CMD_DO_MOTOR_TEST, float(node),
+                            float(mav.MOTOR_TEST_THROTTLE_PERCENT), float(percent), timeout_s,
+                            1.0, 0.0)

@@ -1,0 +1,390 @@
+"""The orchestrator: starts the bus, plant, MCU nodes and gateway as processes, acts as the
+ground station along the scenario's timeline, and writes the run directory.
+
+Lockstep: the plant is stepped by ``SIM_CONTROL`` frames to each timeline instant, the
+ground-station actions happen while it is paused (each acknowledged over CAN by the node before
+the gateway answers), then it runs on. Nothing depends on wall-clock time, so the CAN log and
+the time series are the same bit for bit on every run.
+
+Real time: every process paces itself; the timeline runs on absolute monotonic deadlines.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.bus.connection import open_bus
+from hil.bus.relay import RelayProcess, free_port
+from hil.errors import ConfigError, HilError, PeerTimeoutError, ProcessError
+from hil.gcs import GroundStation
+from hil.outputs import (
+    LoggedFrame,
+    build_timeseries,
+    evaluate,
+    write_can_log,
+    write_json,
+    write_report_png,
+    write_timeseries_csv,
+)
+from hil.plant_node import FREE_RUN, SimCommand, SimState
+from hil.procs import ProcessGroup
+from hil.protocol.codec import Codec
+from hil.reference import motor_reference
+from hil.scenario import RunSettings, Scenario, Step
+
+__all__ = ["BusLogger", "RunResult", "Rig", "run_scenario"]
+
+log = logging.getLogger(__name__)
+
+
+def default_bus() -> str:
+    """``socketcan:vcan0`` when the kernel has it, else ``auto`` (start a relay)."""
+    return "socketcan:vcan0" if Path("/sys/class/net/vcan0").exists() else "auto"
+
+
+def gcs_side(gateway_conn: str) -> str:
+    """The ground-station connection string matching the gateway's (udpin → udpout...)."""
+    scheme, _, rest = gateway_conn.partition(":")
+    pairs = {"udpin": "udpout", "udp": "udpout", "tcpin": "tcp", "udpout": "udpin"}
+    if scheme not in pairs:
+        raise ConfigError(f"--mavlink {gateway_conn!r}: use udpin:HOST:PORT or tcpin:HOST:PORT")
+    return f"{pairs[scheme]}:{rest}"
+
+
+class BusLogger:
+    """Records every frame on the bus in a thread; stamps them with the simulated step.
+
+    In lockstep the stamp is ``step · period`` (the plant's step, from MOTOR_SPEED sequence
+    numbers and SIM_STATUS), so the log is the same on every run; in real time it is the
+    monotonic time since :meth:`start_recording`.
+    """
+
+    def __init__(self, bus: can.BusABC, period_s: float, lockstep: bool) -> None:
+        self.bus = bus
+        self.period_s = period_s
+        self.lockstep = lockstep
+        self.frames: list[LoggedFrame] = []
+        self.recording = False
+        self.step = 0
+        self._t0 = time.monotonic_ns()
+        self._stop = threading.Event()
+        self._speed_base = Codec().frame_id("MOTOR_SPEED", 0)
+        self._status_id = Codec().frame_id("SIM_STATUS", 0)
+        self._node_status_base = Codec().frame_id("NODE_STATUS", 0)
+        self.node_status: dict[int, tuple[int, int]] = {}
+        self.sim_status: tuple[int, int] = (-1, -1)  # (state, step) of the last SIM_STATUS
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name="bus-logger", daemon=True)
+
+    def start(self) -> None:
+        """Start the receiving thread."""
+        self._thread.start()
+
+    def start_recording(self) -> None:
+        """Keep frames from now on (setup traffic before is not part of the run)."""
+        self._t0 = time.monotonic_ns()
+        self.recording = True
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            aid = msg.arbitration_id
+            with self._cond:
+                status = None
+                if aid & ~0xF == self._speed_base and len(msg.data) >= 2:
+                    seq = msg.data[0] | msg.data[1] << 8
+                    delta = (seq - self.step) & 0xFFFF  # unwrap the 16-bit sequence number
+                    self.step += delta if delta < 0x8000 else delta - 0x10000
+                elif aid == self._status_id and len(msg.data) >= 5:
+                    self.step = int.from_bytes(bytes(msg.data[1:5]), "little")
+                    status = (msg.data[0], self.step)
+                elif aid & ~0xF == self._node_status_base and len(msg.data) >= 1:
+                    self.node_status[aid & 0xF] = (msg.data[0] & 0xF, msg.data[0] >> 4)
+                if self.recording:
+                    t = self.step * self.period_s if self.lockstep else (
+                        (time.monotonic_ns() - self._t0) / 1e9)
+                    self.frames.append(LoggedFrame(round(t, 9), self.step, msg))
+                if status is not None:
+                    self.sim_status = status
+                    self._cond.notify_all()
+
+    def stop_recording_at(self, step: int, timeout_s: float = 5.0) -> None:
+        """Stop recording once this logger has seen the plant pause at ``step`` (so the log
+        ends at the same frame on every lockstep run)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.sim_status[1] >= step and self.sim_status[0] != 0,
+                                timeout_s)
+            self.recording = False
+
+    def close(self) -> None:
+        """Stop the thread and shut the bus (idempotent)."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        self.bus.shutdown()
+
+
+@dataclass
+class RunResult:
+    """What a run produced."""
+
+    out_dir: Path
+    passed: bool
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+class Rig:
+    """The processes of a scenario (bus relay, plant, nodes, gateway) and the ground station.
+
+    Used by ``hil run`` (with a timeline) and ``hil up`` (kept running for a human GCS).
+    """
+
+    def __init__(self, sc: Scenario, settings: RunSettings, out_dir: Path, *, lockstep: bool)\
+            -> None:
+        self.sc = sc
+        self.settings = settings
+        self.out = out_dir
+        self.lockstep = lockstep
+        self.procs = ProcessGroup()
+        self.relay: RelayProcess | None = None
+        self.bus_conn = ""
+        self.gateway_conn = ""
+        self.gcs: GroundStation | None = None
+        self.ctl: can.BusABC | None = None
+        self.logger: BusLogger | None = None
+        self.codec = Codec()
+
+    # --- start -----------------------------------------------------------------------------
+    def start(self, *, with_gcs: bool = True) -> None:
+        """Start everything and wait until the gateway reports ready."""
+        sc, out = self.sc, self.out
+        out.mkdir(parents=True, exist_ok=True)
+        bus = self.settings.bus
+        if bus == "auto":
+            bus = default_bus()
+        if bus == "auto":
+            self.relay = RelayProcess(log_path=out / "relay.log").start()
+            bus = self.relay.conn
+        self.bus_conn = bus
+        mav = self.settings.mavlink
+        if mav == "auto":
+            mav = f"udpin:127.0.0.1:{free_port(kind=2)}"
+        self.gateway_conn = mav
+        mode = ["--lockstep"] if self.lockstep else []
+        rate = ["--rate", f"{sc.rate_hz:g}"]
+        self.logger = BusLogger(open_bus(bus), sc.period_s, self.lockstep)
+        self.logger.start()
+        self.ctl = open_bus(bus)
+        self.ctl.set_filters([{"can_id": self.codec.frame_id("SIM_STATUS", 0),
+                               "can_mask": 0x7FF, "extended": False}])
+        self.procs.start("plant", ["plant", "--model", sc.plant_model, "--params",
+                                   json.dumps(sc.plant_params), "--bus", bus, *rate, *mode,
+                                   "--record", str(out / "plant.csv")], out / "plant.log")
+        for n in sc.nodes:
+            self.procs.start(f"mcu{n.id}", ["mcu", "--firmware", n.firmware, "--node", str(n.id),
+                                            "--bus", bus, *rate, *mode, "--store",
+                                            str(out / f"eeprom_node{n.id}.json")],
+                             out / f"mcu{n.id}.log")
+        self.procs.start("gateway", ["gateway", "--bus", bus, "--mavlink", mav, *mode,
+                                     "--tlog", str(out / "gateway.tlog"), "--expect-nodes",
+                                     str(len(sc.nodes))], out / "gateway.log")
+        self.procs.wait_output("gateway", "gateway:")
+        self.procs.wait_output("plant", "plant ")
+        if with_gcs:
+            self.gcs = GroundStation(gcs_side(mav))
+            deadline = time.monotonic() + 30.0
+            while True:
+                self.procs.check()
+                try:
+                    self.gcs.wait_ready(1.0)
+                    break
+                except PeerTimeoutError:
+                    if time.monotonic() > deadline:
+                        raise ProcessError(
+                            "the gateway never reported ready (nodes missing?):\n"
+                            + self.procs.by_role("gateway").log_tail()
+                        ) from None
+
+    # --- plant control -----------------------------------------------------------------------
+    def sim(self, command: int, step: int = 0) -> None:
+        """Send SIM_CONTROL."""
+        assert self.ctl is not None
+        self.ctl.send(self.codec.encode("SIM_CONTROL", 0, command=command, step=step))
+
+    def run_until(self, step: int, *, allow_dead: frozenset[str] = frozenset()) -> None:
+        """Lockstep: run the plant to ``step`` and wait until it reports paused there."""
+        assert self.ctl is not None
+        self.sim(SimCommand.RUN_UNTIL, step)
+        last_check = time.monotonic()
+        while True:
+            msg = self.ctl.recv(timeout=0.2)
+            if msg is not None:
+                f = self.codec.decode(msg)
+                if (not isinstance(f, tuple) and getattr(f, "name", "") == "SIM_STATUS"
+                        and f["step"] >= step and f["state"] != SimState.RUNNING):  # type: ignore[index]
+                    return
+            now = time.monotonic()
+            if msg is None or now - last_check > 0.5:
+                last_check = now
+                self.procs.check(allow=allow_dead)
+
+    # --- timeline ------------------------------------------------------------------------
+    def do(self, step: Step, results: dict[str, Any]) -> None:
+        """Perform one timeline action as the ground station."""
+        gcs = self.gcs
+        assert gcs is not None
+        a, args = step.action, step.args
+        where = f"{self.sc.path}:{step.line}: t={step.t:g} {a}"
+        if a == "param_read":
+            for name in args:
+                results.setdefault("param_read", {})[name] = gcs.read_param(name)
+        elif a == "param_set":
+            for name, value in args.items():
+                stored = gcs.set_param(name, float(value))
+                back = gcs.read_param(name)  # read back from the node over CAN
+                results.setdefault("param_set", {})[name] = {
+                    "requested": float(value), "stored": stored, "read_back": back}
+        elif a == "arm":
+            r = gcs.arm(bool(args))
+            results.setdefault("commands", []).append({"t": step.t, "arm": bool(args),
+                                                      "result": r})
+            if r != 0:
+                raise HilError(f"{where}: the vehicle refused (MAV_RESULT {r})")
+        elif a == "motor_test":
+            r = gcs.motor_test(int(args.get("node", 1)), float(args["percent"]),
+                               float(args.get("timeout_s", 0.0)))
+            results.setdefault("commands", []).append({"t": step.t, "motor_test": args,
+                                                      "result": r})
+            if r != 0:
+                raise HilError(f"{where}: the vehicle refused (MAV_RESULT {r})")
+        elif a == "kill":
+            self.procs.by_role(str(args["process"])).kill(signal.SIGKILL)
+            results.setdefault("killed", []).append(args["process"])
+        elif a == "expect_fault":
+            assert self.logger is not None
+            node, within = int(args.get("node", 1)), float(args.get("within_s", 2.0))
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < within:
+                st = self.logger.node_status.get(node)
+                if st is not None and st[0] == 3:
+                    results.setdefault("faults", []).append(
+                        {"node": node, "fault": st[1], "after_s": time.monotonic() - t0})
+                    return
+                time.sleep(0.01)
+            raise HilError(f"{where}: node {node} did not enter FAULT within {within} s")
+
+    def close(self) -> dict[str, int | None]:
+        """Stop the plant, every process and the relay; idempotent."""
+        codes: dict[str, int | None] = {}
+        try:
+            if self.ctl is not None:
+                try:
+                    self.sim(SimCommand.STOP)
+                except (can.CanError, OSError):
+                    pass
+        finally:
+            if self.gcs is not None:
+                self.gcs.close()
+                self.gcs = None
+            time.sleep(0.05)
+            codes = self.procs.stop_all()
+            if self.logger is not None:
+                self.logger.close()
+                self.logger = None
+            if self.ctl is not None:
+                self.ctl.shutdown()
+                self.ctl = None
+            if self.relay is not None:
+                self.relay.close()
+                self.relay = None
+        return codes
+
+
+def default_out_dir(sc: Scenario) -> Path:
+    """``./runs/<scenario>-<YYYYmmdd-HHMMSS>`` (the wall clock only names the folder)."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path.cwd() / "runs" / f"{sc.name}-{stamp}-{os.getpid()}"
+
+
+def run_scenario(
+    sc: Scenario, settings: RunSettings, out_dir: Path | None = None,
+    *, progress: bool = False,
+) -> RunResult:
+    """Run ``sc`` end to end and write its run directory."""
+    out = out_dir or default_out_dir(sc)
+    lockstep = settings.mode == "lockstep"
+    rig = Rig(sc, settings, out, lockstep=lockstep)
+    results: dict[str, Any] = {"bus": "", "mode": settings.mode, "sources": settings.sources}
+    wall0 = time.monotonic()
+    groups: dict[int, list[Step]] = {}
+    for s in sc.timeline:
+        groups.setdefault(round(s.t * sc.rate_hz), []).append(s)
+    dead: set[str] = set()
+    try:
+        rig.start()
+        results["bus"] = rig.bus_conn
+        results["mavlink"] = rig.gateway_conn
+        assert rig.logger is not None and rig.gcs is not None
+        results["params"] = rig.gcs.fetch_params()
+        rig.logger.start_recording()
+        t_start = time.monotonic()
+        if not lockstep:
+            rig.sim(SimCommand.RUN_UNTIL, FREE_RUN)
+        for k in sorted(groups):
+            if lockstep:
+                rig.run_until(k, allow_dead=frozenset(dead))
+            else:
+                _sleep_until(t_start + k * sc.period_s)
+            for s in groups[k]:
+                rig.do(s, results)
+                if s.action == "kill":
+                    dead.add(str(s.args["process"]))
+            if progress:
+                print(f"  t={k * sc.period_s:7.3f} s  {', '.join(s.action for s in groups[k])}",
+                      flush=True)
+        if "plant" not in dead:
+            if lockstep:
+                rig.run_until(sc.steps, allow_dead=frozenset(dead))
+                rig.logger.stop_recording_at(sc.steps)
+            else:
+                _sleep_until(t_start + sc.duration_s)
+        results["wall_s"] = time.monotonic() - t_start
+    finally:
+        frames = list(rig.logger.frames) if rig.logger else []
+        statustexts = list(rig.gcs.statustexts) if rig.gcs else []
+        results["exit_codes"] = rig.close()
+    results["statustext"] = statustexts
+    write_can_log(out / "can.log", frames)
+    ts = build_timeseries(frames, sc.period_s, sc.nodes[0].id, out / "plant.csv")
+    write_timeseries_csv(out / "timeseries.csv", ts)
+    ref = motor_reference(sc, sc.nodes[0].id)
+    readback = None
+    if "param_set" in results:
+        readback = all(abs(v["read_back"] - v["requested"]) <= 2.0 ** -9 * max(1, abs(
+            v["requested"])) for v in results["param_set"].values())
+    metrics = evaluate(sc, ts, ref, readback_ok=readback)
+    metrics["run"] = {k: v for k, v in results.items() if k != "params"}
+    metrics["run"]["frames_logged"] = len(frames)
+    metrics["run"]["total_wall_s"] = time.monotonic() - wall0
+    metrics["run"]["params_fetched"] = len(results.get("params", {}))
+    write_json(out / "metrics.json", metrics)
+    write_report_png(out / "report.png", sc, ts, ref, metrics)
+    return RunResult(out, bool(metrics["pass"]), metrics)
+
+
+def _sleep_until(deadline: float) -> None:
+    while (rem := deadline - time.monotonic()) > 0:
+        time.sleep(min(rem, 0.05))

@@ -1,0 +1,217 @@
+"""What a run leaves in its directory: CAN log, time series, metrics, report plot.
+
+Built from the frames the orchestrator's bus logger saw (a python-can ``.log`` file) and the
+plant's truth record; compared with the float reference.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.metrics import StepMetrics, rms, step_metrics, steps_from_setpoint
+from hil.protocol.codec import BadFrame, Codec
+from hil.scenario import Scenario
+
+__all__ = ["LoggedFrame", "build_timeseries", "evaluate", "write_can_log", "write_report_png"]
+
+
+@dataclass(frozen=True)
+class LoggedFrame:
+    """A frame as the logger saw it: simulated step (lockstep) or seconds since start."""
+
+    t: float
+    step: int
+    message: can.Message
+
+
+def write_can_log(path: Path, frames: Sequence[LoggedFrame]) -> None:
+    """Write the frames as a python-can log (format from the suffix: .log, .asc, .blf)."""
+    with can.Logger(str(path)) as writer:
+        for f in frames:
+            m = f.message
+            writer.on_message_received(can.Message(
+                timestamp=f.t, arbitration_id=m.arbitration_id, data=bytes(m.data),
+                is_extended_id=m.is_extended_id, is_fd=m.is_fd, channel="hil",
+            ))
+
+
+def build_timeseries(
+    frames: Sequence[LoggedFrame], period_s: float, node: int, truth_csv: Path | None
+) -> dict[str, np.ndarray]:
+    """Per plant step: t, setpoint, measured speed (counts/tick), duty, true speed (counts).
+
+    Rows come from MOTOR_SPEED frames; the setpoint is the last MOTOR_SETPOINT seen; the duty is
+    the MOTOR_PWM that answers the same sequence number.
+    """
+    codec = Codec()
+    rows: dict[int, dict[str, float]] = {}
+    seq_to_step: dict[int, int] = {}
+    sp = 0.0
+    for lf in frames:
+        f = codec.decode(lf.message)
+        if isinstance(f, BadFrame) or f.node != node:
+            continue
+        if f.name == "MOTOR_SETPOINT":
+            sp = float(f["setpoint"])
+        elif f.name == "MOTOR_SPEED":
+            rows[lf.step] = {"setpoint": sp, "speed": float(f["counts"]), "duty": np.nan}
+            seq_to_step[f["seq"]] = lf.step
+        elif f.name == "MOTOR_PWM":
+            k = seq_to_step.get(f["seq"])
+            if k is not None:
+                rows[k]["duty"] = float(f["duty"])
+    steps = np.array(sorted(rows), dtype=int)
+    out: dict[str, np.ndarray] = {
+        "step": steps,
+        "t": steps * period_s,
+        "setpoint": np.array([rows[k]["setpoint"] for k in steps]),
+        "speed": np.array([rows[k]["speed"] for k in steps]),
+        "duty": np.array([rows[k]["duty"] for k in steps]),
+    }
+    if truth_csv is not None and truth_csv.exists():
+        truth: dict[int, float] = {}
+        with open(truth_csv, newline="") as fh:
+            for r in csv.DictReader(fh):
+                truth[int(r["step"])] = float(r["omega_m"])
+        out["omega_m"] = np.array([truth.get(int(k), np.nan) for k in steps])
+    return out
+
+
+def write_timeseries_csv(path: Path, ts: Mapping[str, np.ndarray]) -> None:
+    """Write the time series as CSV, one row per step."""
+    keys = list(ts)
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(keys)
+        for i in range(len(ts["t"])):
+            w.writerow([_fmt(ts[k][i]) for k in keys])
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    return f"{float(v):.6g}"
+
+
+def _metrics(ts: Mapping[str, np.ndarray], band: float) -> list[StepMetrics]:
+    t, sp, y = ts["t"], ts["setpoint"], ts["speed"]
+    out = []
+    for a, b in steps_from_setpoint(t, sp):
+        initial = float(np.mean(y[max(0, a - 20):a])) if a else 0.0
+        out.append(step_metrics(t, y, sp, band, start=a, end=b, initial=initial))
+    return out
+
+
+def evaluate(
+    sc: Scenario,
+    ts: Mapping[str, np.ndarray],
+    ref: Mapping[str, np.ndarray],
+    *,
+    readback_ok: bool | None,
+) -> dict[str, Any]:
+    """Metrics of the HIL run and the float reference, and the scenario's checks."""
+    band = sc.checks.get("settle_band_counts", 3.0)
+    hil_steps = _metrics(ts, band)
+    ref_steps = _metrics(ref, band)
+    n = min(len(ts["speed"]), len(ref["speed"]))
+    k0 = int(np.argmax(ref["setpoint"][:n] > 0)) if np.any(ref["setpoint"][:n] > 0) else 0
+    diff = ts["speed"][k0:n] - ref["speed"][k0:n]
+    checks: dict[str, dict[str, Any]] = {}
+
+    def check(name: str, value: float | None, limit: float, ok: bool) -> None:
+        checks[name] = {"value": value, "limit": limit, "pass": bool(ok)}
+
+    c = sc.checks
+    if "settle_time_s" in c:
+        worst = [m.settling_time for m in hil_steps]
+        val = None if any(w is None for w in worst) else max((w or 0.0) for w in worst)
+        check("settle_time_s", val, c["settle_time_s"],
+              val is not None and val <= c["settle_time_s"])
+    if "overshoot_pct" in c:
+        val = max((m.overshoot_pct for m in hil_steps), default=0.0)
+        check("overshoot_pct", val, c["overshoot_pct"], val <= c["overshoot_pct"])
+    if "sse_counts" in c:
+        val = max((m.steady_state_error for m in hil_steps), default=0.0)
+        check("sse_counts", val, c["sse_counts"], val <= c["sse_counts"])
+    if "vs_reference_rms_counts" in c:
+        val = rms(diff)
+        check("vs_reference_rms_counts", val, c["vs_reference_rms_counts"],
+              val <= c["vs_reference_rms_counts"])
+    if "param_readback" in c and c["param_readback"]:
+        check("param_readback", 1.0 if readback_ok else 0.0, 1.0, bool(readback_ok))
+    if len(hil_steps) != len(ref_steps) or not hil_steps:
+        checks["step_count"] = {"value": len(hil_steps), "limit": len(ref_steps),
+                                "pass": bool(hil_steps) and len(hil_steps) == len(ref_steps)}
+    return {
+        "scenario": sc.name,
+        "steps": len(ts["t"]),
+        "hil": [m.to_dict() for m in hil_steps],
+        "reference": [m.to_dict() for m in ref_steps],
+        "rms_vs_reference_counts": rms(diff),
+        "max_abs_vs_reference_counts": float(np.max(np.abs(diff))) if diff.size else None,
+        "checks": checks,
+        "pass": all(v["pass"] for v in checks.values()),
+    }
+
+
+def write_report_png(
+    path: Path, sc: Scenario, ts: Mapping[str, np.ndarray], ref: Mapping[str, np.ndarray],
+    metrics: Mapping[str, Any],
+) -> None:
+    """Speed vs setpoint (HIL fixed point and float reference) and the duty, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 7), sharex=True,
+                                   gridspec_kw={"height_ratios": [2, 1]})
+    ax1.step(ts["t"], ts["setpoint"], where="post", color="k", lw=1, label="setpoint")
+    ax1.plot(ts["t"], ts["speed"], color="tab:blue", lw=0.8, label="HIL (Q5.10 PID, encoder)")
+    ax1.plot(ref["t"], ref["speed"], color="tab:orange", lw=1, ls="--",
+             label="float reference")
+    band = sc.checks.get("settle_band_counts")
+    if band:
+        ax1.fill_between(ts["t"], ts["setpoint"] - band, ts["setpoint"] + band, step="post",
+                         color="k", alpha=0.08, label=f"±{band:g} counts band")
+    ax1.set_ylabel("speed [counts/tick]")
+    verdict = "PASS" if metrics.get("pass") else "FAIL"
+    ax1.set_title(f"{sc.name} ({sc.mode}, {sc.rate_hz:g} Hz) — {verdict}, "
+                  f"RMS vs float {metrics['rms_vs_reference_counts']:.2f} counts")
+    ax1.legend(loc="lower right", fontsize=8)
+    ax1.grid(alpha=0.3)
+    ax2.plot(ts["t"], ts["duty"], color="tab:blue", lw=0.8, label="HIL duty")
+    ax2.plot(ref["t"], ref["duty"], color="tab:orange", lw=1, ls="--", label="float duty")
+    ax2.set_ylabel("PWM duty [counts]")
+    ax2.set_xlabel("time [s]")
+    ax2.legend(loc="upper right", fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_json(path: Path, doc: Mapping[str, Any]) -> None:
+    """Write a JSON document (NaN → null)."""
+    path.write_text(json.dumps(_clean(doc), indent=1, sort_keys=True))
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, float | np.floating):
+        f = float(v)
+        return None if f != f else f
+    if isinstance(v, np.integer):
+        return int(v)
+    return v

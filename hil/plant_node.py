@@ -1,0 +1,248 @@
+"""The plant process: a plant model on the bus, in real time or in lockstep.
+
+Lockstep (deterministic): the plant starts paused at step 0 and runs only when the orchestrator
+sends ``SIM_CONTROL(command=1, step=N)``. For each step k < N it sends the sensor frames of
+sample k, waits until every actuator frame the model needs has arrived *for sample k* (matched
+on the echoed sequence number), applies them, integrates one period and moves on; at N it
+announces ``SIM_STATUS(paused, N)``. The same scenario twice gives the same frames in the same
+order.
+
+Real time: after the start command the plant ticks on absolute monotonic deadlines, applying
+the latest actuator frames, integrating one period and sending the new sample each tick.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import signal
+import time
+from pathlib import Path
+from types import FrameType
+from typing import IO
+
+import can
+
+from hil.bus.connection import open_bus
+from hil.errors import BusTimeoutError
+from hil.plants.base import PlantModel
+from hil.protocol.codec import BadFrame, Codec, Frame
+from hil.timing import Pacer
+
+__all__ = ["PlantRunner", "SimCommand", "SimState"]
+
+log = logging.getLogger(__name__)
+
+
+class SimCommand:
+    """SIM_CONTROL.command values."""
+
+    RUN_UNTIL = 1
+    STOP = 2
+    QUERY = 3
+
+
+class SimState:
+    """SIM_STATUS.state values."""
+
+    RUNNING = 0
+    PAUSED = 1
+    FINISHED = 2
+
+
+FREE_RUN = 0xFFFFFFFF
+
+
+class PlantRunner:
+    """Runs ``model`` on ``bus`` with sample period ``period_s``.
+
+    :param barrier_timeout_s: lockstep: wall time to wait for a step's actuator frames before
+        giving up (the process exits non-zero so the orchestrator sees it).
+    :param record: CSV file for the true signals, one row per step (None: no record).
+    """
+
+    def __init__(
+        self,
+        model: PlantModel,
+        bus: can.BusABC,
+        period_s: float,
+        *,
+        barrier_timeout_s: float = 5.0,
+        record: Path | None = None,
+    ) -> None:
+        self.model = model
+        self.bus = bus
+        self.period_s = period_s
+        self.barrier_timeout_s = barrier_timeout_s
+        self.codec = Codec()
+        self.step = 0
+        self.run_until = 0
+        self.malformed = 0
+        self.barrier_waits = 0
+        self._stop = False
+        self._record_path = record
+        self._record_file: IO[str] | None = None
+        self._writer: csv.writer | None = None  # type: ignore[valid-type]
+        self._ctl_id = self.codec.frame_id("SIM_CONTROL", 0)
+        keys = model.actuator_keys()
+        self._wanted = keys
+        bases = {self.codec.frame_id(name, 0) for name, _ in keys}
+        bus.set_filters(
+            [{"can_id": b, "can_mask": 0x7F0, "extended": False} for b in sorted(bases)]
+            + [{"can_id": self._ctl_id, "can_mask": 0x7FF, "extended": False}]
+        )
+
+    def stop(self, *_: object) -> None:
+        """End the run after the current step."""
+        self._stop = True
+
+    # --- I/O helpers ---------------------------------------------------------------------
+    def _send_status(self, state: int) -> None:
+        self.bus.send(self.codec.encode("SIM_STATUS", 0, state=state, step=self.step & 0xFFFFFFFF,
+                                        period_us=min(65535, round(self.period_s * 1e6))))
+
+    def _send_samples(self) -> None:
+        for sf in self.model.sample(self.step):
+            self.bus.send(self.codec.encode(sf.name, sf.node, **sf.signals))
+
+    def _record(self) -> None:
+        if self._record_path is None:
+            return
+        row = {"step": self.step, "t": round(self.step * self.period_s, 9), **self.model.truth()}
+        if self._writer is None:
+            self._record_file = open(self._record_path, "w", newline="")  # noqa: SIM115
+            self._writer = csv.DictWriter(self._record_file, fieldnames=list(row))
+            self._writer.writeheader()
+        self._writer.writerow(row)
+
+    def _handle(self, msg: can.Message) -> Frame | None:
+        f = self.codec.decode(msg)
+        if isinstance(f, BadFrame):
+            self.malformed += 1
+            return None
+        if f.name == "SIM_CONTROL":
+            cmd = f["command"]
+            if cmd == SimCommand.RUN_UNTIL:
+                self.run_until = f["step"]
+            elif cmd == SimCommand.STOP:
+                self._stop = True
+            elif cmd == SimCommand.QUERY:
+                running = self.step < self.run_until
+                self._send_status(SimState.RUNNING if running else SimState.PAUSED)
+            return None
+        return f
+
+    # --- lockstep --------------------------------------------------------------------------
+    def run_lockstep(self) -> None:
+        """Step on command, waiting for each step's actuator frames (see the module doc)."""
+        self._send_status(SimState.PAUSED)
+        while not self._stop:
+            if self.step >= self.run_until:
+                msg = self.bus.recv(timeout=0.05)
+                if msg is not None:
+                    self._handle(msg)
+                continue
+            self._record()
+            self._send_samples()
+            self._barrier()
+            if self._stop:
+                break
+            self.model.advance(self.period_s)
+            self.step += 1
+            if self.step == self.run_until:
+                self._send_status(SimState.PAUSED)
+        self._send_status(SimState.FINISHED)
+
+    def _barrier(self) -> None:
+        seq = self.step & 0xFFFF
+        missing = set(self._wanted)
+        deadline = time.monotonic() + self.barrier_timeout_s
+        while missing and not self._stop:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise BusTimeoutError(
+                    f"lockstep: step {self.step}: no {sorted(missing)} within "
+                    f"{self.barrier_timeout_s} s"
+                )
+            msg = self.bus.recv(timeout=remaining)
+            if msg is None:
+                continue
+            f = self._handle(msg)
+            if f is None:
+                continue
+            key = (f.name, f.node)
+            if key in missing and f.signals.get("seq") == seq:
+                self.model.apply(f)
+                missing.discard(key)
+            elif key in self._wanted:
+                self.barrier_waits += 1  # a stale frame (earlier step): ignore
+
+    # --- real time ---------------------------------------------------------------------------
+    def run_realtime(self, duration_s: float | None = None, *, autostart: bool = False) -> None:
+        """Tick on absolute deadlines after the start command (or at once with autostart)."""
+        self._send_status(SimState.PAUSED)
+        while not autostart and not self._stop and self.run_until == 0:
+            msg = self.bus.recv(timeout=0.05)
+            if msg is not None:
+                self._handle(msg)
+        pacer = Pacer(round(self.period_s * 1e9))
+        limit = None if duration_s is None else round(duration_s / self.period_s)
+        self._record()
+        self._send_samples()
+        while not self._stop and (limit is None or self.step < limit):
+            while (rem := pacer.remaining_ns() - pacer.spin_margin_ns) > 0:
+                msg = self.bus.recv(timeout=rem / 1e9)
+                if msg is not None and (f := self._handle(msg)) is not None:
+                    self.model.apply(f)
+            pacer.wait()
+            while (msg := self.bus.recv(timeout=0)) is not None:
+                if (f := self._handle(msg)) is not None:
+                    self.model.apply(f)
+            self.model.advance(self.period_s)
+            self.step += 1
+            self._record()
+            self._send_samples()
+            if self.step % 100 == 0:
+                self._send_status(SimState.RUNNING)
+        self._send_status(SimState.FINISHED)
+
+    def close(self) -> None:
+        """Flush the record and shut the bus (idempotent)."""
+        if self._record_file is not None:
+            self._record_file.close()
+            self._record_file = None
+        self.bus.shutdown()
+
+
+def main_plant(
+    model: PlantModel,
+    bus_conn: str,
+    *,
+    period_s: float,
+    lockstep: bool,
+    record: Path | None,
+    duration_s: float | None = None,
+    autostart: bool = False,
+) -> int:
+    """Entry point of ``hil plant``; returns the exit code."""
+    runner = PlantRunner(model, open_bus(bus_conn), period_s, record=record)
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        runner.stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    print(f"plant {model.name} on {bus_conn} at {1 / period_s:.0f} Hz "
+          f"({'lockstep' if lockstep else 'real time'})", flush=True)
+    try:
+        if lockstep:
+            runner.run_lockstep()
+        else:
+            runner.run_realtime(duration_s, autostart=autostart)
+    except BusTimeoutError as exc:
+        log.error("%s", exc)
+        print(f"error: {exc}", flush=True)
+        return 3
+    finally:
+        runner.close()
+    return 0

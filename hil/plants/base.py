@@ -1,0 +1,86 @@
+"""The contract between a plant process and a plant model.
+
+A model owns its physics (states, fixed-step integration) and its I/O mapping: which actuator
+frames drive it, which sensor frames it produces each sample. The plant process
+(:mod:`hil.plant_node`) owns the bus, the pacing and the lockstep barrier.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+import importlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from hil.errors import ConfigError
+from hil.protocol.codec import Frame
+
+__all__ = ["PLANTS", "PlantModel", "SensorFrame", "make_plant"]
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    """A sensor frame to send: DBC name, node ID, raw signals."""
+
+    name: str
+    node: int
+    signals: Mapping[str, int]
+
+
+class PlantModel(ABC):
+    """A continuous plant sampled every ``period_s``.
+
+    Subclasses set :attr:`name` and implement the four hooks.
+    """
+
+    name: ClassVar[str] = ""
+
+    @abstractmethod
+    def actuator_keys(self) -> frozenset[tuple[str, int]]:
+        """The (frame name, node) pairs the lockstep barrier waits for each step."""
+
+    @abstractmethod
+    def apply(self, frame: Frame) -> bool:
+        """Take an actuator frame; return False when the frame is not for this model."""
+
+    @abstractmethod
+    def advance(self, dt_s: float) -> None:
+        """Integrate the dynamics over ``dt_s`` seconds with the held inputs."""
+
+    @abstractmethod
+    def sample(self, step: int) -> list[SensorFrame]:
+        """The sensor frames for sample ``step`` (quantized, as the sensors give them)."""
+
+    @abstractmethod
+    def truth(self) -> dict[str, float]:
+        """The true signals (SI units) for the time-series record."""
+
+    def actuators_lost(self) -> None:  # noqa: B027 - optional hook
+        """Called when actuator frames stop arriving in real time (hold last input by default)."""
+
+
+# Model name → (module, class), imported only when asked for (as python-can's BACKENDS table).
+PLANTS: dict[str, tuple[str, str]] = {
+    "os4_motor": ("hil.plants.motor", "OS4MotorPlant"),
+}
+
+
+def make_plant(name: str, params: Mapping[str, Any] | None = None) -> PlantModel:
+    """Build the plant model ``name`` with keyword parameters from a scenario.
+
+    :raises ConfigError: unknown model or unknown/invalid parameter.
+    """
+    try:
+        module, cls_name = PLANTS[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown plant model {name!r}; known: {', '.join(sorted(PLANTS))}"
+        ) from None
+    cls = getattr(importlib.import_module(module), cls_name)
+    try:
+        plant = cls(**dict(params or {}))
+    except TypeError as exc:
+        raise ConfigError(f"plant {name}: {exc}") from exc
+    assert isinstance(plant, PlantModel)
+    return plant

@@ -1,0 +1,176 @@
+"""One OS4 propulsion group: DC motor + gearbox + propeller (Bouabdallah et al., eq. 12–14).
+
+The low-inductance DC motor, with the propeller load reflected through the gearbox, gives
+eq. (13) of the OS4 paper:
+
+    dω_m/dt = -ω_m/τ - d/(η·r³·J_t)·ω_m² + u/(k_m·τ),      τ = R·J_t/k_m²
+
+ω_m motor speed (rad/s), u armature voltage (V), propeller speed Ω = ω_m/r (rad/s). Linearized
+at ω0 (eq. 14): dω_m/dt = -A·ω_m + B·u + C with A = 1/τ + 2·d·ω0/(η·r³·J_t),
+B = 1/(k_m·τ), C = d·ω0²/(η·r³·J_t).
+
+The paper does not give the motor's constants; **every default below is an assumption (A)**
+chosen for a 25 g motor, 6 g gearbox and 6 g propeller at 12 V, except J_r and d, which are the
+OS4 proxies of reference.md (S). Sensor: a quadrature encoder on the motor shaft, counts
+accumulated over each sample period (quantized exactly: the angle is integrated and floored, so
+the quantization error never accumulates). Actuator: 10-bit PWM duty → mean voltage.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from hil.errors import ConfigError
+from hil.plants.base import PlantModel, SensorFrame
+from hil.protocol.codec import Frame
+
+__all__ = ["MotorParams", "OS4MotorPlant", "motor_derivative"]
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class MotorParams:
+    """Propulsion-group constants (SI). Defaults: assumptions (A) unless marked (S)."""
+
+    R: float = 0.6  # armature resistance, Ω (A)
+    k_m: float = 5.2e-3  # torque / back-EMF constant, N·m/A = V·s/rad (A)
+    J_m: float = 4.0e-7  # motor rotor inertia, kg·m² (A)
+    J_r: float = 6.0e-5  # propeller inertia, kg·m² (S, OS4 proxy)
+    d: float = 7.5e-7  # propeller drag factor, N·m·s² (S, OS4 proxy)
+    b: float = 3.13e-5  # propeller thrust factor, N·s² (S, OS4 proxy)
+    r: float = 4.0  # gearbox reduction ratio (A)
+    eta: float = 0.9  # gearbox efficiency (A)
+    v_bat: float = 12.0  # supply voltage, V (A)
+    pwm_bits: int = 10  # PWM resolution, bits
+    counts_per_rev: int = 512  # encoder counts per motor revolution (128 lines × 4) (A)
+
+    def __post_init__(self) -> None:
+        for name in ("R", "k_m", "J_m", "J_r", "r", "eta", "v_bat"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"motor parameter {name} must be finite and > 0, got {v}")
+        if not (0 < self.eta <= 1):
+            raise ConfigError(f"motor parameter eta must be in (0, 1], got {self.eta}")
+        if self.d < 0 or self.b < 0:
+            raise ConfigError("motor parameters d and b must be >= 0")
+        if not 1 <= self.pwm_bits <= 16 or self.counts_per_rev <= 0:
+            raise ConfigError("pwm_bits must be 1..16 and counts_per_rev > 0")
+
+    @property
+    def J_t(self) -> float:
+        """Total inertia seen by the motor shaft, kg·m² (propeller reflected through the gear)."""
+        return self.J_m + self.J_r / (self.eta * self.r * self.r)
+
+    @property
+    def tau(self) -> float:
+        """Motor time constant τ = R·J_t/k_m², s."""
+        return self.R * self.J_t / (self.k_m * self.k_m)
+
+    @property
+    def load_coeff(self) -> float:
+        """d/(η·r³·J_t), 1/rad: the quadratic propeller-load coefficient of eq. (13)."""
+        return self.d / (self.eta * self.r**3 * self.J_t)
+
+    @property
+    def pwm_max(self) -> int:
+        """Largest duty, counts."""
+        return (1 << self.pwm_bits) - 1
+
+    def linearized(self, omega0: float) -> tuple[float, float, float]:
+        """(A, B, C) of eq. (14) at motor speed ``omega0`` rad/s."""
+        a = 1.0 / self.tau + 2.0 * self.load_coeff * omega0
+        b = 1.0 / (self.k_m * self.tau)
+        c = self.load_coeff * omega0 * omega0
+        return a, b, c
+
+    def counts_per_tick(self, omega_m: float, period_s: float) -> float:
+        """Motor speed (rad/s) in encoder counts per sample period."""
+        return omega_m * period_s * self.counts_per_rev / TWO_PI
+
+
+def motor_derivative(p: MotorParams, omega: float, u: float) -> float:
+    """dω_m/dt of eq. (13), rad/s², for voltage ``u`` V (a motor that can't run backwards)."""
+    return -omega / p.tau - p.load_coeff * omega * abs(omega) + u / (p.k_m * p.tau)
+
+
+class OS4MotorPlant(PlantModel):
+    """The propulsion group of motor module ``node``, integrated with RK4 sub-steps.
+
+    :param node: node ID of the motor module driving it.
+    :param substeps: RK4 sub-steps per sample period.
+    :param params: motor constants (a :class:`MotorParams` or a mapping of its fields).
+    """
+
+    name = "os4_motor"
+
+    def __init__(
+        self,
+        node: int = 1,
+        substeps: int = 4,
+        params: MotorParams | dict[str, float] | None = None,
+        omega0: float = 0.0,
+    ) -> None:
+        if isinstance(params, dict):
+            try:
+                params = MotorParams(**params)
+            except TypeError as exc:
+                raise ConfigError(f"os4_motor params: {exc}") from exc
+        self.p = params or MotorParams()
+        if substeps < 1:
+            raise ConfigError(f"substeps must be >= 1, got {substeps}")
+        self.node = node
+        self.substeps = substeps
+        self.omega = float(omega0)  # motor speed, rad/s
+        self.theta = 0.0  # motor angle, rad
+        self.duty = 0  # held PWM duty, counts
+        self.voltage_override: float | None = None  # float reference only: unquantized drive
+        self._last_count = 0
+
+    def actuator_keys(self) -> frozenset[tuple[str, int]]:
+        return frozenset({("MOTOR_PWM", self.node)})
+
+    def apply(self, frame: Frame) -> bool:
+        if frame.name != "MOTOR_PWM" or frame.node != self.node:
+            return False
+        self.duty = min(max(int(frame["duty"]), 0), self.p.pwm_max)
+        return True
+
+    @property
+    def voltage(self) -> float:
+        """Armature voltage from the held duty (or the reference's override), V."""
+        if self.voltage_override is not None:
+            return self.voltage_override
+        return self.p.v_bat * self.duty / self.p.pwm_max
+
+    def advance(self, dt_s: float) -> None:
+        p, u = self.p, self.voltage
+        h = dt_s / self.substeps
+        w, th = self.omega, self.theta
+        f = motor_derivative
+        for _ in range(self.substeps):
+            k1 = f(p, w, u)
+            k2 = f(p, w + 0.5 * h * k1, u)
+            k3 = f(p, w + 0.5 * h * k2, u)
+            k4 = f(p, w + h * k3, u)
+            # θ integrates ω exactly along the same RK4 stages (Simpson on ω)
+            th += h * (w + (h / 6.0) * (k1 + k2 + k3))
+            w += (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        self.omega, self.theta = w, th
+
+    def sample(self, step: int) -> list[SensorFrame]:
+        count = math.floor(self.theta * self.p.counts_per_rev / TWO_PI)
+        delta = count - self._last_count
+        self._last_count = count
+        delta = max(-32768, min(32767, delta))
+        return [SensorFrame("MOTOR_SPEED", self.node, {"seq": step & 0xFFFF, "counts": delta,
+                                                       "flags": 0})]
+
+    def truth(self) -> dict[str, float]:
+        return {
+            "omega_m": self.omega,
+            "omega_prop": self.omega / self.p.r,
+            "voltage": self.voltage,
+            "thrust": self.p.b * (self.omega / self.p.r) ** 2,
+        }

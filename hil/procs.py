@@ -1,0 +1,140 @@
+"""Child processes the orchestrator starts: one role each, logged, ended by PID.
+
+Every process is ``python -m hil.cli <subcommand> ...``, so each part can equally be run by
+hand on another machine. Stopping is SIGTERM, a wait, then SIGKILL: no orphans.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import TracebackType
+
+from hil.errors import ProcessError
+
+__all__ = ["ManagedProcess", "ProcessGroup"]
+
+
+class ManagedProcess:
+    """One child process with its log file."""
+
+    def __init__(self, role: str, args: list[str], log_path: Path) -> None:
+        self.role = role
+        self.argv = [sys.executable, "-m", "hil.cli", *args]
+        self.log_path = log_path
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def pid(self) -> int | None:
+        """The child's PID once started."""
+        return self.proc.pid if self.proc else None
+
+    def start(self) -> ManagedProcess:
+        """Start the child, stdout and stderr to its log file."""
+        with open(self.log_path, "ab") as log:
+            env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT,
+                                         stdin=subprocess.DEVNULL, env=env)
+        return self
+
+    def alive(self) -> bool:
+        """True while the child runs."""
+        return self.proc is not None and self.proc.poll() is None
+
+    def returncode(self) -> int | None:
+        """Exit code, None while running."""
+        return None if self.proc is None else self.proc.poll()
+
+    def log_tail(self, lines: int = 15) -> str:
+        """The last lines of the child's log."""
+        try:
+            text = self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.splitlines()[-lines:])
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        """Send ``sig`` to the child (fault injection)."""
+        if self.alive() and self.proc is not None:
+            self.proc.send_signal(sig)
+
+    def stop(self, timeout_s: float = 5.0) -> int | None:
+        """SIGTERM, wait ``timeout_s``, then SIGKILL. Idempotent; returns the exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+class ProcessGroup:
+    """The processes of one run; stopped in reverse start order."""
+
+    def __init__(self) -> None:
+        self.procs: list[ManagedProcess] = []
+
+    def start(self, role: str, args: list[str], log_path: Path) -> ManagedProcess:
+        """Start and remember a child."""
+        p = ManagedProcess(role, args, log_path).start()
+        self.procs.append(p)
+        return p
+
+    def by_role(self, role: str) -> ManagedProcess:
+        """The child with ``role``."""
+        for p in self.procs:
+            if p.role == role:
+                return p
+        raise ProcessError(f"no process with role {role!r}")
+
+    def check(self, *, allow: frozenset[str] = frozenset()) -> None:
+        """Raise if a child died (except the roles in ``allow``).
+
+        :raises ProcessError: with the dead child's log tail.
+        """
+        for p in self.procs:
+            if p.role in allow:
+                continue
+            code = p.returncode()
+            if code is not None:
+                raise ProcessError(
+                    f"{p.role} (pid {p.pid}) exited with code {code}:\n{p.log_tail()}"
+                )
+
+    def stop_all(self, timeout_s: float = 5.0) -> dict[str, int | None]:
+        """Stop every child, newest first; returns the exit codes by role."""
+        codes = {}
+        for p in reversed(self.procs):
+            codes[p.role] = p.stop(timeout_s)
+        return codes
+
+    def wait_output(self, role: str, text: str, timeout_s: float = 15.0) -> None:
+        """Wait until ``role``'s log contains ``text``.
+
+        :raises ProcessError: the child died or the text did not appear in time.
+        """
+        p = self.by_role(role)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if text in p.log_tail(200):
+                return
+            if not p.alive():
+                raise ProcessError(f"{role} exited with code {p.returncode()}:\n{p.log_tail()}")
+            time.sleep(0.02)
+        raise ProcessError(f"{role} did not report {text!r} within {timeout_s} s")
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop_all()

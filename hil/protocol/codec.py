@@ -1,0 +1,149 @@
+"""The CAN protocol codec: DBC (cantools) in, frames out. No I/O.
+
+One DBC file (``hilgate.dbc``, shipped as package data) defines every frame. A frame's 11-bit ID
+is ``base | node``: bits 10..4 pick the DBC message (its ``BO_`` id, node 0), bits 3..0 carry
+the MCU node ID (1..15; 0 = simulation master). Decoding never raises on bad input: a frame
+that cannot be understood comes back as a :class:`BadFrame` value with the reason, so callers
+count and drop it, as pymavlink's robust parser returns ``MAVLink_bad_data``.
+"""
+
+from __future__ import annotations
+
+import enum
+import importlib.resources
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any
+
+import can
+import cantools
+import cantools.database
+
+from hil.errors import ProtocolError
+
+__all__ = [
+    "NODE_MASK",
+    "BadFrame",
+    "BadReason",
+    "Codec",
+    "Frame",
+    "load_database",
+]
+
+NODE_MASK = 0x00F
+MAX_NODE = 15
+
+
+class BadReason(enum.Enum):
+    """Why a received frame was dropped."""
+
+    UNKNOWN_ID = "unknown id"
+    BAD_DLC = "wrong data length"
+    EXTENDED_ID = "extended id (the protocol uses 11-bit ids)"
+    REMOTE = "remote frame"
+    ERROR_FRAME = "error frame"
+    UNDECODABLE = "signals out of range"
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A decoded protocol frame: DBC message name, node ID and raw integer signals."""
+
+    name: str
+    node: int
+    signals: Mapping[str, int] = field(default_factory=dict)
+    timestamp: float = 0.0
+
+    def __getitem__(self, key: str) -> int:
+        return self.signals[key]
+
+
+@dataclass(frozen=True)
+class BadFrame:
+    """A frame that was not understood; counted and dropped by the receiver."""
+
+    reason: BadReason
+    arbitration_id: int
+    data: bytes
+    detail: str = ""
+
+
+@cache
+def load_database() -> cantools.database.can.Database:
+    """The protocol's DBC, loaded once from package data."""
+    text = importlib.resources.files("hil.protocol").joinpath("hilgate.dbc").read_text("utf-8")
+    db = cantools.database.load_string(text, database_format="dbc", strict=True)
+    assert isinstance(db, cantools.database.can.Database)
+    return db
+
+
+class Codec:
+    """Encode and decode protocol frames.
+
+    :param db: a cantools database; the shipped DBC by default.
+    """
+
+    def __init__(self, db: cantools.database.can.Database | None = None) -> None:
+        self.db = db if db is not None else load_database()
+        self._by_base: dict[int, Any] = {}
+        self._by_name: dict[str, Any] = {}
+        for msg in self.db.messages:
+            if msg.frame_id & NODE_MASK:
+                raise ProtocolError(f"DBC message {msg.name}: id {msg.frame_id:#x} has node bits")
+            self._by_base[msg.frame_id] = msg
+            self._by_name[msg.name] = msg
+
+    def frame_id(self, name: str, node: int) -> int:
+        """The arbitration ID of frame ``name`` for ``node``."""
+        try:
+            msg = self._by_name[name]
+        except KeyError:
+            raise ProtocolError(f"no frame named {name!r} in the DBC") from None
+        if not 0 <= node <= MAX_NODE:
+            raise ProtocolError(f"node id must be 0..{MAX_NODE}, got {node}")
+        return int(msg.frame_id) | node
+
+    def encode(self, name: str, node: int, **signals: int) -> can.Message:
+        """Encode frame ``name`` for ``node``; every signal must be given and in range.
+
+        :raises ProtocolError: unknown frame, missing signal or value out of the DBC range.
+        """
+        fid = self.frame_id(name, node)
+        msg = self._by_name[name]
+        try:
+            data = msg.encode(signals, scaling=False, strict=True)
+        except (cantools.database.EncodeError, KeyError, ValueError) as exc:
+            raise ProtocolError(f"cannot encode {name}: {exc}") from exc
+        return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+    def decode(self, message: can.Message) -> Frame | BadFrame:
+        """Decode a received frame; a frame that can't be understood is a :class:`BadFrame`."""
+        aid = message.arbitration_id
+        data = bytes(message.data)
+        if message.is_error_frame:
+            return BadFrame(BadReason.ERROR_FRAME, aid, data)
+        if message.is_extended_id:
+            return BadFrame(BadReason.EXTENDED_ID, aid, data)
+        if message.is_remote_frame:
+            return BadFrame(BadReason.REMOTE, aid, data)
+        msg = self._by_base.get(aid & ~NODE_MASK)
+        if msg is None:
+            return BadFrame(BadReason.UNKNOWN_ID, aid, data)
+        if len(data) != msg.length:
+            return BadFrame(
+                BadReason.BAD_DLC, aid, data, f"{msg.name} needs {msg.length} bytes, got {len(data)}"
+            )
+        try:
+            signals = msg.decode(data, decode_choices=False, scaling=False)
+        except (cantools.database.DecodeError, ValueError) as exc:  # pragma: no cover
+            return BadFrame(BadReason.UNDECODABLE, aid, data, str(exc))
+        for sig in msg.signals:
+            v = signals[sig.name]
+            if (sig.minimum is not None and v < sig.minimum) or (
+                sig.maximum is not None and v > sig.maximum
+            ):
+                return BadFrame(
+                    BadReason.UNDECODABLE, aid, data, f"{msg.name}.{sig.name}={v} out of range"
+                )
+        return Frame(msg.name, aid & NODE_MASK, signals, message.timestamp)

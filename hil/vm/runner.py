@@ -1,0 +1,289 @@
+"""Run one command inside the guest and get its exit code and output.
+
+The guest sees the host's root file system read-only (so the host's Python, its installed
+packages, python-can and can-utils are all there at the same paths), its own tmpfs ``/tmp``,
+``/run``, ``/dev/shm``, and ``workdir`` writable at the same absolute path as on the host. So a
+command such as ``python -m pytest tests/vm`` run with ``workdir`` = the repo root works exactly
+as on the host, and may start as many Python processes as it likes; they meet on ``vcan0``.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from hil.vm.errors import VMError, VMTimeoutError
+from hil.vm.kit import TAG_HOSTROOT, TAG_JOB, TAG_WORK, Accel, Kit, build_kit, detect_accel
+
+#: Kernel command line: serial console, power off (not reboot) on panic, quiet boot.
+KERNEL_CMDLINE = (
+    "console=ttyS0 panic=-1 quiet loglevel=3 mitigations=off tsc=reliable no_timer_check "
+    "i8042.noaux i8042.nomux i8042.nopnp i8042.nokbd random.trust_cpu=on"
+)
+#: Guest memory (MiB) and virtual CPUs unless ``$HILGATE_VM_MEM_MB`` / ``$HILGATE_VM_CPUS`` say.
+DEFAULT_MEM_MB = 2048
+DEFAULT_CPUS = 2
+#: Python interpreter names mapped to the host's real interpreter (a pyenv shim is a bash
+#: script: each start would cost a shell plus pyenv's lookup, seconds under emulation).
+PYTHON_NAMES = frozenset({"python", "python3", f"python3.{sys.version_info.minor}"})
+
+
+@dataclass(frozen=True)
+class GuestResult:
+    """Outcome of :func:`run_in_guest`.
+
+    ``returncode`` is the command's exit status; ``stdout`` its standard output and error,
+    interleaved; ``wall_s`` the host wall time from starting QEMU to its exit (boot + command +
+    power-off), in seconds; ``accel`` the accelerator used; ``console`` the guest's serial log.
+    """
+
+    returncode: int
+    stdout: str
+    wall_s: float
+    accel: str = ""
+    console: str = ""
+
+
+def _qemu_binary() -> str:
+    exe = shutil.which("qemu-system-x86_64")
+    if exe is None:
+        raise VMError("qemu-system-x86_64 not found: apt-get install -y qemu-system-x86")
+    return exe
+
+
+def qemu_argv(
+    kit: Kit,
+    accel: Accel,
+    *,
+    jobdir: Path,
+    workdir: Path,
+    console_log: Path,
+    mem_mb: int = DEFAULT_MEM_MB,
+    cpus: int = DEFAULT_CPUS,
+    qemu: str = "qemu-system-x86_64",
+) -> list[str]:
+    """The QEMU command line for one guest run (no network device at all)."""
+    accel_opt = "kvm" if accel.name == "kvm" else "tcg,thread=multi,tb-size=256"
+    cpu = "host" if accel.name == "kvm" else "max"
+
+    def share(path: Path, tag: str, *extra: str) -> list[str]:
+        opts = [f"local,path={path}", f"mount_tag={tag}", "security_model=none", *extra]
+        return ["-virtfs", ",".join([*opts, "multidevs=remap"])]
+
+    return [
+        qemu,
+        "-nodefaults",
+        "-no-user-config",
+        "-nographic",
+        "-monitor",
+        "none",
+        "-nic",
+        "none",
+        "-machine",
+        "q35",
+        "-accel",
+        accel_opt,
+        "-cpu",
+        cpu,
+        "-smp",
+        str(cpus),
+        "-m",
+        str(mem_mb),
+        "-no-reboot",
+        "-kernel",
+        str(kit.kernel),
+        "-initrd",
+        str(kit.initramfs),
+        "-append",
+        KERNEL_CMDLINE,
+        "-serial",
+        f"file:{console_log}",
+        *share(Path("/"), TAG_HOSTROOT, "readonly=on"),
+        *share(jobdir, TAG_JOB),
+        *share(workdir, TAG_WORK),
+    ]
+
+
+def guest_env(workdir: Path, env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment a guest command gets: a small clean one, then ``env`` on top.
+
+    ``PATH`` starts with the host interpreter's folder so ``python`` is the real interpreter;
+    ``PYTHONPATH`` is ``workdir`` so the working tree's packages import first; ``HILGATE_IN_GUEST``
+    is ``1``.
+    """
+    host_path = os.environ.get("PATH", "/usr/local/bin:/usr/bin:/bin")
+    base = {
+        "PATH": os.pathsep.join(
+            [str(Path(sys.executable).parent), host_path, "/usr/sbin", "/sbin"]
+        ),
+        "HOME": str(Path.home()),
+        "LANG": "C.UTF-8",
+        "LC_ALL": "C.UTF-8",
+        "TERM": "dumb",
+        "TMPDIR": "/tmp",
+        "PYTHONUNBUFFERED": "1",
+        "PYTHONPATH": str(workdir),
+        "MPLBACKEND": "Agg",
+        "MPLCONFIGDIR": "/tmp/.mplconfig",
+        "XDG_CACHE_HOME": "/tmp/.cache",
+        "HILGATE_IN_GUEST": "1",
+    }
+    for key in ("CI", "HILGATE_CACHE"):
+        if key in os.environ:
+            base[key] = os.environ[key]
+    if env:
+        base.update(env)
+    return base
+
+
+def resolve_argv(argv: Sequence[str]) -> list[str]:
+    """``argv`` with a bare ``python``/``python3`` replaced by the host's real interpreter."""
+    if not argv:
+        raise VMError("no command given to run in the guest")
+    out = list(argv)
+    if out[0] in PYTHON_NAMES:
+        out[0] = sys.executable
+    return out
+
+
+def render_job(argv: Sequence[str], workdir: Path, env: Mapping[str, str]) -> str:
+    """The ``job.sh`` the guest's /init runs (host ``/bin/sh`` in the chroot)."""
+    assigns = " ".join(shlex.quote(f"{k}={v}") for k, v in sorted(env.items()))
+    cmd = " ".join(shlex.quote(a) for a in argv)
+    return (
+        "# generated by hil.vm.runner\n"
+        f"cd {shlex.quote(str(workdir))} || exit 125\n"
+        f"exec /usr/bin/env -i {assigns} {cmd}\n"
+    )
+
+
+def _tail(path: Path, limit: int = 3000) -> str:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return ""
+    return text[-limit:]
+
+
+def run_in_guest(
+    argv: list[str],
+    *,
+    workdir: Path,
+    timeout_s: float,
+    env: dict[str, str] | None = None,
+    kit: Kit | None = None,
+    accel: Accel | None = None,
+    on_output: Callable[[str], None] | None = None,
+) -> GuestResult:
+    """Boot the guest, run ``argv`` in ``workdir`` there, power off; return its result.
+
+    ``workdir`` (an existing host folder) is writable in the guest at the same absolute path and
+    is the command's current directory. ``timeout_s`` bounds the whole run (boot included), in
+    seconds: past it the guest is killed and :class:`VMTimeoutError` raised. ``env`` is added to
+    :func:`guest_env`. ``on_output`` receives the command's output as it comes (for live logs).
+    Raises :class:`VMError` with the reason when the guest cannot start or ends without an exit
+    code.
+    """
+    workdir = Path(workdir).resolve()
+    if not workdir.is_dir():
+        raise VMError(f"workdir {workdir} is not a folder")
+    kit = kit or build_kit()
+    accel = accel or detect_accel()
+    qemu = _qemu_binary()
+    mem_mb = int(os.environ.get("HILGATE_VM_MEM_MB", DEFAULT_MEM_MB))
+    cpus = int(os.environ.get("HILGATE_VM_CPUS", min(DEFAULT_CPUS, os.cpu_count() or 1)))
+    full_env = guest_env(workdir, env)
+    with tempfile.TemporaryDirectory(prefix="hilgate-vm-job-") as job_s:
+        jobdir = Path(job_s)
+        os.chmod(jobdir, 0o755)
+        (jobdir / "workdir").write_text(str(workdir))
+        (jobdir / "job.sh").write_text(render_job(resolve_argv(argv), workdir, full_env))
+        console_log = jobdir / "console.log"
+        output = jobdir / "output"
+        qemu_log = jobdir / "qemu.log"
+        cmd = qemu_argv(
+            kit,
+            accel,
+            jobdir=jobdir,
+            workdir=workdir,
+            console_log=console_log,
+            mem_mb=mem_mb,
+            cpus=cpus,
+            qemu=qemu,
+        )
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
+        pos = 0
+        chunks: list[str] = []
+
+        def pump() -> None:
+            nonlocal pos
+            try:
+                with output.open("rb") as fh:
+                    fh.seek(pos)
+                    data = fh.read()
+            except FileNotFoundError:
+                return
+            if data:
+                pos += len(data)
+                text = data.decode(errors="replace")
+                chunks.append(text)
+                if on_output is not None:
+                    on_output(text)
+
+        with qemu_log.open("wb") as qlog:
+            try:
+                proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=qlog, stderr=qlog)
+            except OSError as exc:
+                raise VMError(f"cannot start {qemu}: {exc}") from exc
+            try:
+                while proc.poll() is None:
+                    pump()
+                    if time.monotonic() > deadline:
+                        proc.kill()
+                        proc.wait()
+                        pump()
+                        raise VMTimeoutError(
+                            f"guest command {argv!r} did not finish within {timeout_s:.0f} s "
+                            f"(accel {accel.name}); output so far:\n{''.join(chunks)[-3000:]}"
+                        )
+                    time.sleep(0.05)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        wall = time.monotonic() - t0
+        pump()
+        console = _tail(console_log, 20000)
+        rc_file = jobdir / "rc"
+        if not rc_file.exists():
+            init_error = _tail(jobdir / "init-error")
+            reason = (
+                f"guest setup failed: {init_error.strip()}"
+                if init_error
+                else f"guest ended without an exit code (QEMU exit status {proc.returncode})"
+            )
+            raise VMError(
+                f"{reason}; accel {accel.name} ({accel.reason})\n"
+                f"--- QEMU log ---\n{_tail(qemu_log)}\n--- guest console (tail) ---\n"
+                f"{console[-3000:]}"
+            )
+        try:
+            rc = int(rc_file.read_text().strip())
+        except ValueError as exc:
+            raise VMError(f"guest wrote a bad exit code {rc_file.read_text()!r}") from exc
+        return GuestResult(
+            returncode=rc,
+            stdout="".join(chunks),
+            wall_s=wall,
+            accel=accel.name,
+            console=console,
+        )
