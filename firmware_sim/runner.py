@@ -6,8 +6,8 @@ runs. Deadline misses are added to the node's overrun counter (reported in NODE_
 
 Lockstep: the node ticks once per sensor frame from the plant, so the plant's step k and the
 node's tick k are the same instant of simulated time; other frames are serviced as they arrive.
-A plant that stops sending while running (``plant_timeout_s`` of wall time, or 30 s while the
-simulation is paused) puts the node into its failsafe (FAULT, PLANT_LOST, outputs off).
+A plant that goes silent for ``plant_timeout_s`` of wall time (a paused plant repeats its
+SIM_STATUS every 100 ms) puts the node into its failsafe (FAULT, PLANT_LOST, outputs off).
 """
 
 from __future__ import annotations
@@ -39,7 +39,6 @@ FIRMWARES: dict[str, tuple[str, str]] = {
     "motor_module": ("firmware_sim.motor_module", "MotorModule"),
 }
 
-PAUSED_TIMEOUT_S = 30.0
 IDLE_STATUS_S = 2.0
 
 
@@ -112,7 +111,6 @@ class NodeRunner:
         codec = node.codec
         self._sim_status_id = codec.frame_id("SIM_STATUS", 0)
         self._sensor_ids = {codec.frame_id("MOTOR_SPEED", node.node_id)}
-        self._sim_paused = True
         bus.set_filters([
             {"can_id": node.node_id, "can_mask": 0x00F, "extended": False},
             {"can_id": 0, "can_mask": 0x00F, "extended": False},
@@ -136,10 +134,6 @@ class NodeRunner:
             except can.CanError as exc:
                 log.warning("node %d: send failed: %s", self.node.node_id, exc)
 
-    def _track_sim(self, msg: can.Message) -> None:
-        if msg.arbitration_id == self._sim_status_id and len(msg.data) >= 1:
-            self._sim_paused = msg.data[0] != 0
-
     def run_realtime(self, duration_s: float | None = None) -> RunStats:
         """Tick every ``node.period_s`` on absolute deadlines until stopped."""
         node, bus = self.node, self.bus
@@ -155,14 +149,13 @@ class NodeRunner:
                 if rem <= 0:
                     break
                 msg = bus.recv(timeout=rem / 1e9)
-                if msg is not None:
-                    self._track_sim(msg)
+                if msg is not None and msg.arbitration_id != self._sim_status_id:
                     node.receive(msg)
             before = pacer.overruns
             lateness = pacer.wait()
             while (msg := bus.recv(timeout=0)) is not None:
-                self._track_sim(msg)
-                node.receive(msg)
+                if msg.arbitration_id != self._sim_status_id:
+                    node.receive(msg)
             node.overruns += pacer.overruns - before
             node.service()
             node.tick()
@@ -183,24 +176,22 @@ class NodeRunner:
             msg = bus.recv(timeout=0.05)
             now = time.monotonic()
             if msg is None:
-                limit = PAUSED_TIMEOUT_S if self._sim_paused else self.plant_timeout_s
-                if node.state == NodeState.ARMED and now - last_plant > limit:
+                if node.state == NodeState.ARMED and now - last_plant > self.plant_timeout_s:
                     log.warning("node %d: plant silent %.2f s: failsafe", node.node_id,
                                 now - last_plant)
                     node.enter_fault(Fault.PLANT_LOST)
+                # no plant at all (not yet started, or gone): a slow heartbeat for discovery
                 if now - last_status > IDLE_STATUS_S and now - last_plant > IDLE_STATUS_S:
                     node.send_status()
                     last_status = now
                 self.flush()
                 continue
             if msg.arbitration_id == self._sim_status_id:
-                self._track_sim(msg)
-                last_plant = now
+                last_plant = now  # the plant is alive (it repeats its status while paused)
                 continue
             is_sensor = msg.arbitration_id in self._sensor_ids
             if is_sensor:
                 last_plant = now
-                self._sim_paused = False
             node.receive(msg)
             consumed = node.service()
             if is_sensor and any(f.name == "MOTOR_SPEED" for f in consumed):

@@ -120,11 +120,12 @@ class CanSide:
         if f.node == 0:
             return
         info = self.nodes.get(f.node)
+        if info is None and f.name in ("NODE_STATUS", "PARAM_RESP"):
+            info = self.nodes[f.node] = NodeInfo(f.node)
+            self._new_nodes.append(f.node)
+            self.on_event(6, f"node {f.node} online")
         if f.name == "NODE_STATUS":
-            if info is None:
-                info = self.nodes[f.node] = NodeInfo(f.node)
-                self._new_nodes.append(f.node)
-                self.on_event(6, f"node {f.node} online")
+            assert info is not None
             state, fault = NodeState(f["state"]), Fault(f["fault"])
             if fault & ~info.fault:
                 names = ", ".join(x.name.lower().replace("_", " ") for x in Fault
@@ -139,6 +140,13 @@ class CanSide:
         elif f.name == "MOTOR_TLM":
             info.setpoint, info.speed, info.duty = f["setpoint"], f["speed"], f["duty"]
             info.last_seen = time.monotonic()
+
+    def probe(self) -> None:
+        """Ask every node ID not yet known for parameter 0: nodes answer, and are found even
+        when their boot heartbeat went out before the gateway listened."""
+        for nid in range(1, 16):
+            if nid not in self.nodes:
+                self.send("PARAM_REQ", nid, op=0, index=0, seq=self._next_seq(), value=0)
 
     def take_new_nodes(self) -> list[int]:
         """Nodes seen for the first time since the last call."""
@@ -178,7 +186,8 @@ class CanSide:
             self.send("PARAM_REQ", node, op=2, index=index, seq=self._next_seq(), value=0)
 
             def is_answer(f: Frame, i: int = index) -> bool:
-                if f.node != node or f["index"] != i:
+                if f.node != node or f.name not in ("PARAM_NAME", "PARAM_RESP") or \
+                        f["index"] != i:
                     return False
                 if f.name == "PARAM_NAME":
                     parts[f["part"]] = bytes(f[f"c{k}"] for k in range(6))
@@ -214,7 +223,14 @@ class CanSide:
             and f["command"] == command,
             f"CMD_ACK from node {node}",
         )
-        return AckResult(f["result"])
+        result = AckResult(f["result"])
+        info = self.nodes.get(node)
+        if info is not None and result == AckResult.ACCEPTED:
+            if command == NodeCommand.ARM:
+                info.state = NodeState.ARMED
+            elif command in (NodeCommand.DISARM, NodeCommand.CLEAR_FAULT):
+                info.state = NodeState.DISARMED
+        return result
 
     def setpoint(self, node: int, setpoint: int, *, ack: bool = True) -> AckResult | None:
         """Send a speed setpoint (counts/tick); with ``ack`` wait for the node's CMD_ACK."""

@@ -115,6 +115,8 @@ class MavlinkService:
             self.mav.set_send_callback(lambda m, *a, **k: tl.write(m.get_msgbuf()))
         now = time.monotonic()
         self._next_hb = now
+        self._next_probe = now
+        self._probed = False
         self._next_tlm = now
         self._next_keepalive = now
         self._next_text = now
@@ -161,6 +163,11 @@ class MavlinkService:
         return loaded >= self.expect_nodes
 
     # --- the loop body ----------------------------------------------------------------------
+    @property
+    def dropped_packets(self) -> int:
+        """Bad packets plus unfinished ones dropped when the next datagram arrived."""
+        return self.bad_packets + int(getattr(self.mav_conn, "partial_drops", 0))
+
     def poll(self) -> None:
         """Handle every MAVLink packet waiting, then the periodic duties."""
         while True:
@@ -188,6 +195,10 @@ class MavlinkService:
         self._periodic(time.monotonic())
 
     def _periodic(self, now: float) -> None:
+        if (not self.ready or not self._probed) and now >= self._next_probe:
+            self._next_probe = now + 1.0
+            self._probed = True
+            self.can.probe()
         if now >= self._next_hb:
             self._next_hb += 1.0
             self._heartbeat()
@@ -228,7 +239,7 @@ class MavlinkService:
         present = mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if nodes else 0
         healthy = present if all(n.state != NodeState.FAULT for n in nodes) else 0
         load = max((n.cpu_load for n in nodes), default=0) * 10
-        drops = self.can.malformed + self.bad_packets
+        drops = self.can.malformed + self.dropped_packets
         self.mav.sys_status_send(present, present, healthy, min(load, 1000), 0, -1, -1,
                                  0, min(drops, 65535), 0, 0, 0, 0)
 

@@ -84,6 +84,7 @@ class BusLogger:
         self._node_status_base = Codec().frame_id("NODE_STATUS", 0)
         self.node_status: dict[int, tuple[int, int]] = {}
         self.sim_status: tuple[int, int] = (-1, -1)  # (state, step) of the last SIM_STATUS
+        self._last_status_data = b""
         self._cond = threading.Condition()
         self._thread = threading.Thread(target=self._run, name="bus-logger", daemon=True)
 
@@ -113,6 +114,10 @@ class BusLogger:
                     status = (msg.data[0], self.step)
                 elif aid & ~0xF == self._node_status_base and len(msg.data) >= 1:
                     self.node_status[aid & 0xF] = (msg.data[0] & 0xF, msg.data[0] >> 4)
+                if status is not None and bytes(msg.data) == self._last_status_data:
+                    continue  # a paused plant's liveness repeat: keep the first only
+                if status is not None:
+                    self._last_status_data = bytes(msg.data)
                 if self.recording:
                     t = self.step * self.period_s if self.lockstep else (
                         (time.monotonic_ns() - self._t0) / 1e9)
@@ -370,7 +375,12 @@ def run_scenario(
     write_can_log(out / "can.log", frames)
     ts = build_timeseries(frames, sc.period_s, sc.nodes[0].id, out / "plant.csv")
     write_timeseries_csv(out / "timeseries.csv", ts)
-    ref = motor_reference(sc, sc.nodes[0].id)
+    schedule = None
+    if not lockstep:  # compare the loop against the instants the setpoints really arrived
+        sp = ts["setpoint"]
+        schedule = [(int(ts["step"][i]), int(sp[i])) for i in range(len(sp))
+                    if i == 0 or sp[i] != sp[i - 1]]
+    ref = motor_reference(sc, sc.nodes[0].id, schedule=schedule)
     readback = None
     if "param_set" in results:
         readback = all(abs(v["read_back"] - v["requested"]) <= 2.0 ** -9 * max(1, abs(

@@ -4,7 +4,9 @@ Lockstep (deterministic): the plant starts paused at step 0 and runs only when t
 sends ``SIM_CONTROL(command=1, step=N)``. For each step k < N it sends the sensor frames of
 sample k, waits until every actuator frame the model needs has arrived *for sample k* (matched
 on the echoed sequence number), applies them, integrates one period and moves on; at N it
-announces ``SIM_STATUS(paused, N)``. The same scenario twice gives the same frames in the same
+announces ``SIM_STATUS(paused, N)`` and repeats it every 100 ms while paused, so the nodes'
+watchdogs can tell a paused plant from a dead one (loggers keep only the first of identical
+repeats, which keeps the log deterministic). The same scenario twice gives the same frames in the same
 order.
 
 Real time: after the start command the plant ticks on absolute monotonic deadlines, applying
@@ -51,6 +53,7 @@ class SimState:
 
 
 FREE_RUN = 0xFFFFFFFF
+PAUSED_HEARTBEAT_S = 0.1
 
 
 class PlantRunner:
@@ -136,12 +139,18 @@ class PlantRunner:
     def run_lockstep(self) -> None:
         """Step on command, waiting for each step's actuator frames (see the module doc)."""
         self._send_status(SimState.PAUSED)
+        next_beat = time.monotonic() + PAUSED_HEARTBEAT_S
         while not self._stop:
             if self.step >= self.run_until:
                 msg = self.bus.recv(timeout=0.05)
                 if msg is not None:
                     self._handle(msg)
+                now = time.monotonic()
+                if now >= next_beat:  # liveness for the nodes' watchdogs while paused
+                    next_beat = now + PAUSED_HEARTBEAT_S
+                    self._send_status(SimState.PAUSED)
                 continue
+            next_beat = time.monotonic() + PAUSED_HEARTBEAT_S
             self._record()
             self._send_samples()
             self._barrier()

@@ -38,10 +38,14 @@ def setpoint_schedule(sc: Scenario, node: int, params: dict[str, float]) -> list
     return out
 
 
-def motor_reference(sc: Scenario, node: int = 1) -> dict[str, Array]:
+def motor_reference(
+    sc: Scenario, node: int = 1, *, schedule: list[tuple[int, int]] | None = None
+) -> dict[str, Array]:
     """Simulate the scenario's motor loop in floating point; arrays per step.
 
-    Returns ``t`` (s), ``setpoint`` and ``speed`` (counts/tick, exact), ``duty`` (counts).
+    ``schedule`` overrides the (step, setpoint) changes of the timeline — a real-time run
+    passes the instants its setpoints actually reached the node, so the comparison is of the
+    loop, not of the wall-clock jitter of the ground station. Returns ``t`` (s), ``setpoint`` and ``speed`` (counts/tick, exact), ``duty`` (counts).
     """
     plant = make_plant(sc.plant_model, sc.plant_params)
     if not isinstance(plant, OS4MotorPlant):
@@ -57,7 +61,7 @@ def motor_reference(sc: Scenario, node: int = 1) -> dict[str, Array]:
                     events.setdefault(k, []).append(("param", (name[len(prefix):], float(v))))
         elif s.action == "arm":
             events.setdefault(k, []).append(("arm", bool(s.args)))
-    sched = dict(setpoint_schedule(sc, node, params))
+    sched = dict(schedule if schedule is not None else setpoint_schedule(sc, node, params))
     dt = sc.period_s
     n = sc.steps
     pid = FloatPID(params["KP"], params["KI"], params["KD"], i_limit=params["I_LIM"],

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import io
+import json
 import math
+import os
+from pathlib import Path
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from hil.bench.cli import main
+from hil.bench.report import BenchResult, write_result
 from hil.bench.stats import histogram, ratio, sequence_gaps, summarize
 
 
@@ -123,3 +129,64 @@ class TestSequenceGaps:
 def test_ratio() -> None:
     assert ratio(30.0, 10.0) == 3.0
     assert ratio(1.0, 0.0) is None
+
+
+# ------------------------------------------------------------- bench outputs and bad input
+
+
+class TestBenchOutput:
+    """The bench front end: JSON + PNG files, one-line errors; no timing is asserted."""
+
+    def test_write_result_json_and_png(self, tmp_path: Path) -> None:
+        result = BenchResult("unit", {"rate_hz": 1000}, series={"lat": [1.0, 2.0, 3.0, 50.0]})
+        sink = io.StringIO()
+        doc = write_result(result, tmp_path, stdout=sink)
+        assert json.loads(sink.getvalue())["summary"]["lat"]["max"] == 50.0
+        on_disk = json.loads((tmp_path / "bench-unit.json").read_text())
+        assert on_disk["summary"]["lat"]["p50"] == 2.0 and on_disk["unit"] == "us"
+        assert (tmp_path / "bench-unit.png").read_bytes()[:4] == b"\x89PNG"
+        assert doc["files"]["png"].endswith(".png")
+
+    def test_jitter_short_run(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        status = main(["jitter", "--rate", "2000", "--duration", "0.05", "--floor", "none",
+                       "--out", str(tmp_path)])
+        assert status == 0
+        doc = json.loads(capsys.readouterr().out)
+        assert doc["ticks"] == 100
+        assert doc["summary"]["lateness"]["count"] == 100
+        assert {"overruns", "skipped", "realtime"} <= set(doc)
+        assert (tmp_path / "bench-jitter.png").exists()
+
+    @pytest.mark.parametrize(
+        "argv",
+        [
+            ["jitter", "--rate", "1e9"],
+            ["jitter", "--rate", "-5"],
+            ["bus", "--bus", "hilbus:nobody-here"],
+            ["bus", "--bus", "nosuchscheme:x"],
+            ["bus", "--bus", "hilbus:x", "--max-rate", "1e12"],
+            ["mavlink"],
+        ],
+    )
+    def test_bad_input_is_one_error_line(
+        self, argv: list[str], capsys: pytest.CaptureFixture[str], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch,
+    ) -> None:
+        monkeypatch.setenv("HIL_RUNTIME_DIR", str(tmp_path))
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ")
+        assert "Traceback" not in err[0]
+
+    def test_bus_bench_starts_its_hub(
+        self, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    ) -> None:
+        status = main(["bus", "--bus", f"hilbus:bench-test?runtime_dir={tmp_path}", "--start",
+                       "--count", "50", "--max-rate", "2000", "--step-seconds", "0.2",
+                       "--floor", "none", "--no-plot"])
+        assert status == 0
+        doc = json.loads(capsys.readouterr().out)
+        assert doc["summary"]["round_trip"]["count"] == 50
+        assert doc["lost_round_trips"] == 0
+        assert all(s["silent_loss"] == 0 for s in doc["throughput_steps"])
+        assert not (tmp_path / f"hilbus-{os.getuid()}" / "bench-test" / "hub.sock").exists()

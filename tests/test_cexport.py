@@ -64,8 +64,16 @@ LINEAR_CASES: dict[str, Callable[[], LinearRealization]] = {
 PID_CASES: dict[str, Callable[[], FixedPID]] = {
     "pid_intpid": lambda: FixedPID.from_intpid(IntPID(PIDGains(2000, 30, 9000, 12))),
     "pid_backcalc": lambda: FixedPID(
-        3000, 80, 500, frac=10, out_min=-512, out_max=511, i_limit=400, d_shift=3,
-        anti_windup="backcalc", kb=256,
+        3000,
+        80,
+        500,
+        frac=10,
+        out_min=-512,
+        out_max=511,
+        i_limit=400,
+        d_shift=3,
+        anti_windup="backcalc",
+        kb=256,
     ),
 }
 
@@ -157,8 +165,19 @@ def _build(tmp: Path, name: str, src: Any, main: str) -> Path:
     (tmp / "main.c").write_text(main, encoding="utf-8")
     exe = tmp / "run"
     subprocess.run(
-        [gcc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-o", str(exe),
-         str(tmp / "main.c"), str(tmp / f"{name}.c")],
+        [
+            gcc,
+            "-std=c99",
+            "-O2",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-pedantic",
+            "-o",
+            str(exe),
+            str(tmp / "main.c"),
+            str(tmp / f"{name}.c"),
+        ],
         check=True,
         capture_output=True,
         cwd=tmp,
@@ -172,10 +191,10 @@ def _edge_inputs(fmt: QFormat, runs: int, n: int, n_in: int, seed: int) -> np.nd
     lo, hi = fmt.min_raw, fmt.max_raw
     u = rng.integers(lo, hi + 1, size=(runs, n, n_in), dtype=np.int64)
     q = runs // 6
-    u[:q] = np.where(rng.random((q, n, n_in)) < 0.5, lo, hi)          # bang-bang extremes
+    u[:q] = np.where(rng.random((q, n, n_in)) < 0.5, lo, hi)  # bang-bang extremes
     alt = np.where(np.arange(n) % 2 == 0, hi, lo)[None, :, None]
-    u[q : 2 * q] = alt                                                  # worst-case alternation
-    u[2 * q : 3 * q] = rng.integers(-3, 4, size=(q, n, n_in))           # rounding region
+    u[q : 2 * q] = alt  # worst-case alternation
+    u[2 * q : 3 * q] = rng.integers(-3, 4, size=(q, n, n_in))  # rounding region
     u[3 * q : 4 * q] = 0
     u[3 * q : 4 * q, 0, :] = rng.choice([lo, hi, 1, -1], size=(q, n_in))  # impulses
     u[4 * q : 5 * q] = np.repeat(rng.integers(lo, hi + 1, size=(q, 1, n_in)), n, axis=1)  # steps
@@ -259,8 +278,12 @@ def test_gcc_matches_controllers_pid_intpid(tmp_path: Path) -> None:
     """The C of FixedPID.from_intpid computes what controllers.pid.IntPID computes."""
     gains = PIDGains(2000, 30, 9000, 12)
     name = "pid_intpid"
-    exe = _build(tmp_path, name, export_c(FixedPID.from_intpid(IntPID(gains)), name),
-                 _PID_MAIN.format(name=name))
+    exe = _build(
+        tmp_path,
+        name,
+        export_c(FixedPID.from_intpid(IntPID(gains)), name),
+        _PID_MAIN.format(name=name),
+    )
     ref = IntPID(gains)
     rng = np.random.default_rng(11)
     lines, outs = [], []

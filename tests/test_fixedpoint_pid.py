@@ -16,11 +16,20 @@ def test_bit_exact_with_intpid_100k() -> None:
     rng = random.Random(2024)
     n_vec = 0
     for _ in range(200):
-        g = PIDGains(rng.randint(-32768, 32767), rng.randint(-32768, 32767),
-                     rng.randint(-32768, 32767), rng.randint(1, 15))
+        g = PIDGains(
+            rng.randint(-32768, 32767),
+            rng.randint(-32768, 32767),
+            rng.randint(-32768, 32767),
+            rng.randint(1, 15),
+        )
         lo = rng.randint(-3000, 0)
-        ref = IntPID(g, out_min=lo, out_max=rng.randint(lo + 1, 3000),
-                     i_limit=rng.randint(0, 70000), d_shift=rng.randint(0, 15))
+        ref = IntPID(
+            g,
+            out_min=lo,
+            out_max=rng.randint(lo + 1, 3000),
+            i_limit=rng.randint(0, 70000),
+            d_shift=rng.randint(0, 15),
+        )
         fx = FixedPID.from_intpid(ref)
         span = rng.choice([8, 1100, 40000, 70000])
         for k in range(520):
@@ -28,8 +37,12 @@ def test_bit_exact_with_intpid_100k() -> None:
             assert fx.step(sp, y) == ref.step(sp, y)
             n_vec += 1
             if k in (130, 390):
-                g2 = PIDGains(rng.randint(-32768, 32767), rng.randint(-32768, 32767),
-                              rng.randint(-32768, 32767), g.frac_bits)
+                g2 = PIDGains(
+                    rng.randint(-32768, 32767),
+                    rng.randint(-32768, 32767),
+                    rng.randint(-32768, 32767),
+                    g.frac_bits,
+                )
                 ref.set_gains(g2)
                 fx.set_gains(g2.kp, g2.ki, g2.kd)
             if k == 260:
@@ -42,21 +55,42 @@ def test_bit_exact_with_intpid_100k() -> None:
 @pytest.mark.parametrize("aw", ["clamping", "backcalc"])
 def test_vectorized_equals_scalar(aw: str) -> None:
     rng = np.random.default_rng(1)
-    pid = FixedPID(3000, 200, 4000, frac=10, out_min=-500, out_max=500, i_limit=300,
-                   d_shift=3, anti_windup=aw, kb=512)
+    pid = FixedPID(
+        3000,
+        200,
+        4000,
+        frac=10,
+        out_min=-500,
+        out_max=500,
+        i_limit=300,
+        d_shift=3,
+        anti_windup=aw,
+        kb=512,
+    )
     sp = rng.integers(-5000, 5000, size=(50, 200))
     y = rng.integers(-5000, 5000, size=(50, 200))
     out = pid.simulate(sp, y)
     for r in range(0, 50, 7):
         pid.reset()
-        assert [pid.step(int(a), int(b)) for a, b in zip(sp[r], y[r], strict=True)] == out[r].tolist()
+        assert [pid.step(int(a), int(b)) for a, b in zip(sp[r], y[r], strict=True)] == out[
+            r
+        ].tolist()
 
 
 def test_backcalc_limits_windup() -> None:
-    clamp = FixedPID(1024, 100, 0, frac=10, out_min=0, out_max=100, i_limit=100000 >> 10,
-                     d_shift=0)
-    back = FixedPID(1024, 100, 0, frac=10, out_min=0, out_max=100, i_limit=100000 >> 10,
-                    d_shift=0, anti_windup="backcalc", kb=1024)
+    clamp = FixedPID(1024, 100, 0, frac=10, out_min=0, out_max=100, i_limit=100000 >> 10, d_shift=0)
+    back = FixedPID(
+        1024,
+        100,
+        0,
+        frac=10,
+        out_min=0,
+        out_max=100,
+        i_limit=100000 >> 10,
+        d_shift=0,
+        anti_windup="backcalc",
+        kb=1024,
+    )
     for _ in range(200):
         clamp.step(1000, 0)
         back.step(1000, 0)
@@ -77,8 +111,9 @@ def test_bumpless_gain_change() -> None:
 
 
 def test_from_continuous_and_twin() -> None:
-    pid = FixedPID.from_continuous(2.0, 50.0, 0.001, dt=0.001, tf=0.003, out_min=-1000,
-                                   out_max=1000)
+    pid = FixedPID.from_continuous(
+        2.0, 50.0, 0.001, dt=0.001, tf=0.003, out_min=-1000, out_max=1000
+    )
     assert pid.d_shift == 2
     twin = pid.twin()
     diffs = [abs(pid.step(100, k // 10) - twin.step(100.0, float(k // 10))) for k in range(500)]

@@ -68,7 +68,11 @@ def test_overflow_scalar_vector(xs: list[int], word: int, signed: bool, mode: st
 
 @settings(max_examples=300, deadline=None)
 @given(
-    st.lists(st.floats(min_value=-4.0, max_value=4.0, allow_nan=False), min_size=1, max_size=20),
+    st.lists(
+        st.floats(min_value=-4.0, max_value=4.0, allow_nan=False, allow_subnormal=False),
+        min_size=1,
+        max_size=20,
+    ),
     st.integers(min_value=2, max_value=32),
     st.integers(min_value=-4, max_value=30),
     modes,
@@ -84,8 +88,9 @@ def test_quantize_scalar_vector(vals: list[float], word: int, frac: int, mode: s
 
 @settings(max_examples=200, deadline=None)
 @given(
-    st.lists(st.tuples(st.integers(-32768, 32767), st.integers(-32768, 32767)), min_size=1,
-             max_size=20),
+    st.lists(
+        st.tuples(st.integers(-32768, 32767), st.integers(-32768, 32767)), min_size=1, max_size=20
+    ),
     modes,
     st.sampled_from(["saturate", "wrap"]),
 )
@@ -122,8 +127,14 @@ def test_for_range_and_headroom() -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(word=0, frac=0), dict(word=65, frac=0), dict(word=1, frac=0), dict(word=16, frac=200),
-     dict(word=16.0, frac=3), dict(word=16, frac=3, signed=1)],
+    [
+        dict(word=0, frac=0),
+        dict(word=65, frac=0),
+        dict(word=1, frac=0),
+        dict(word=16, frac=200),
+        dict(word=16.0, frac=3),
+        dict(word=16, frac=3, signed=1),
+    ],
 )
 def test_invalid_formats(kwargs: dict[str, object]) -> None:
     with pytest.raises(ParameterError):

@@ -134,8 +134,9 @@ def test_state_space_forms_and_mimo() -> None:
     assert pole_zero_report(auto).max_pole_shift <= best + 1e-15
     rng = np.random.default_rng(5)
     a = np.diag([0.9, 0.5, -0.3]) + 0.01 * rng.standard_normal((3, 3))
-    sys = control.ss(a, rng.standard_normal((3, 2)) * 0.1, rng.standard_normal((2, 3)),
-                     np.zeros((2, 2)), True)
+    sys = control.ss(
+        a, rng.standard_normal((3, 2)) * 0.1, rng.standard_normal((2, 3)), np.zeros((2, 2)), True
+    )
     m = state_space(sys)
     u = rng.integers(-30000, 30000, size=(100, 2))
     y = m.simulate(u)

@@ -28,10 +28,11 @@ from typing import Any
 import can
 import pytest
 
+from hil.bench.servers import ChildRelay
 from hil.bench.stats import sequence_gaps
 from hil.bus import open_bus
 from hil.bus.loopback import HubProcess, LoopbackBus
-from hil.bus.relay import LOOPBACK, RelayProcess, free_port, wait_for_port
+from hil.bus.relay import RelayProcess, free_port
 from hil.errors import BusError
 
 RECV_TIMEOUT_S = 5.0  # bounds a failing test; no check depends on it
@@ -58,6 +59,8 @@ class Transport:
     conn: str | None  # a connection string another process can open; None = in-process only
     fd: bool = True
     fd_reason: str = ""
+    total_order: bool = True
+    order_reason: str = ""
     opened: list[can.BusABC] = field(default_factory=list)
 
     def open(self, receive_own_messages: bool = False) -> can.BusABC:
@@ -71,35 +74,6 @@ class Transport:
         self.opened.clear()
 
 
-class _ChildRelay:
-    """The relay in a child process without ``hil.cli`` (until the lead's CLI exists)."""
-
-    def __init__(self) -> None:
-        self.port = free_port()
-        self.conn = f"remote:ws://{LOOPBACK}:{self.port}/"
-        self._proc = subprocess.Popen(
-            [sys.executable, "-c",
-             "import sys; from hil.bus.relay import serve; serve(port=int(sys.argv[1]))",
-             str(self.port)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        try:
-            wait_for_port(LOOPBACK, self.port, 15.0)
-        except BaseException:
-            self.close()
-            raise
-
-    def close(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.terminate()
-            try:
-                self._proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait()
-
-
 @pytest.fixture(scope="module", params=BUSES)
 def server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
     tuple[str, Any]
@@ -110,7 +84,7 @@ def server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFact
         if importlib.util.find_spec("hil.cli") is not None:
             relay: Any = RelayProcess().start()
         else:
-            relay = _ChildRelay()
+            relay = ChildRelay(free_port())
         try:
             yield name, relay
         finally:
@@ -141,11 +115,14 @@ def transport(server: tuple[str, Any]) -> Iterator[Transport]:
             name,
             lambda own: can.Bus(interface="virtual", channel=channel, receive_own_messages=own),
             None,
+            total_order=False,
+            order_reason=_NO_TOTAL_ORDER,
         )
     elif name == "remote":
         conn: str = srv.conn
         t = Transport(
             name, lambda own: open_bus(conn, receive_own_messages=own), conn,
+            total_order=False, order_reason=f"relay on a virtual bus: {_NO_TOTAL_ORDER}",
         )
     elif name == "hilbus":
         hub: HubProcess = srv
@@ -158,6 +135,15 @@ def transport(server: tuple[str, Any]) -> Iterator[Transport]:
         yield t
     finally:
         t.close_all()
+
+
+# python-can's VirtualBus.send puts a copy in each receiver's queue in a loop without a lock
+# (can/interfaces/virtual.py), so two concurrent senders can reach two receivers in different
+# orders; the python-can-remote relay serves every client from a thread on such a virtual bus.
+_NO_TOTAL_ORDER = (
+    "no total order: python-can's VirtualBus delivers to each receiver queue without a lock, "
+    "so concurrent senders interleave differently per receiver"
+)
 
 
 def frame(tag: int, seq: int, *, arb: int = 0x100) -> can.Message:
@@ -254,7 +240,8 @@ class TestTransportContract:
         got = tags_seqs(drain(b, expect=n))
         assert got == [(3, i) for i in range(n)]
 
-    def test_global_order_identical_at_two_receivers(self, transport: Transport) -> None:
+    def _interleaved(self, transport: Transport) -> tuple[list[tuple[int, int]], ...]:
+        """Two senders (other processes when possible) × 400 frames, seen by two receivers."""
         r1, r2 = transport.open(), transport.open()
         n = 400
         if transport.conn is not None:  # senders in two other OS processes
@@ -278,10 +265,20 @@ class TestTransportContract:
                 th.join()
             got1 = tags_seqs(drain(r1, expect=2 * n))
             got2 = tags_seqs(drain(r2, expect=2 * n))
-        assert len(got1) == 2 * n
+        return got1, got2
+
+    def test_interleaved_senders_keep_per_sender_order(self, transport: Transport) -> None:
+        for got in self._interleaved(transport):
+            assert len(got) == 800
+            for tag in (10, 11):
+                assert [s for t, s in got if t == tag] == list(range(400))
+
+    def test_global_order_identical_at_two_receivers(self, transport: Transport) -> None:
+        if not transport.total_order:
+            pytest.skip(f"{transport.name}: {transport.order_reason}")
+        got1, got2 = self._interleaved(transport)
+        assert len(got1) == 800
         assert got1 == got2  # one total order, as bus arbitration gives
-        for tag in (10, 11):
-            assert [s for t, s in got1 if t == tag] == list(range(n))
 
     def test_can_fd_64_bytes(self, transport: Transport) -> None:
         if not transport.fd:

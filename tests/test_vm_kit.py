@@ -25,6 +25,7 @@ from hil.vm.kit import (
     Kit,
     _busybox,
     _expected_stamp,
+    _init_digest,
     detect_accel,
     extract_vmlinux,
     load_kit,
@@ -303,12 +304,15 @@ def test_stamp_makes_second_build_instant_and_detects_change(tmp_path: Path) -> 
         "kernel_package": "linux-image-x",
         "kernel_version": "1",
         "modules": ["can.ko"],
+        "init_sha256": _init_digest(["can.ko"]),
     }
     (tmp_path / STAMP_NAME).write_text(json.dumps(stamp))
     loaded = load_kit(tmp_path)
     assert loaded is not None and loaded.kernel == kit.kernel and loaded.modules == ("can.ko",)
     (tmp_path / STAMP_NAME).write_text(json.dumps({**stamp, "kit_format": -1}))
     assert load_kit(tmp_path) is None  # a format bump forces a rebuild
+    (tmp_path / STAMP_NAME).write_text(json.dumps({**stamp, "init_sha256": "0" * 64}))
+    assert load_kit(tmp_path) is None  # so does a change of the generated /init
     (tmp_path / STAMP_NAME).write_text(json.dumps(stamp))
     kit.initramfs.unlink()
     assert load_kit(tmp_path) is None  # a missing file too

@@ -97,6 +97,7 @@ __all__ = [
     "get_realization",
     "limit_cycle_search",
     "parse_qformat",
+    "parse_tf",
     "pole_zero_report",
     "realization_from_dict",
     "sos",

@@ -101,7 +101,12 @@ class LimitCycleResult:
 
 
 def limit_cycle_search(
-    real: LinearRealization, *, trials: int = 32, steps: int = 2000, seed: int = 0, scale: float = 0.25
+    real: LinearRealization,
+    *,
+    trials: int = 32,
+    steps: int = 2000,
+    seed: int = 0,
+    scale: float = 0.25,
 ) -> LimitCycleResult:
     """Look for zero-input limit cycles: random initial states (within ``scale`` of each state
     format's range), zero input for ``steps`` samples; a trajectory that is still non-zero and
@@ -215,7 +220,7 @@ def closed_loop_compare(
     if not (math.isfinite(dt) and dt > 0):
         raise ParameterError(f"dt must be finite and > 0, got {dt}")
     pd = control.ss(plant if plant.dt not in (0, None) else control.c2d(plant, dt, "zoh"))
-    A, B, C, D = (np.asarray(m, dtype=float) for m in (pd.A, pd.B, pd.C, pd.D))
+    A, B, C, _D = (np.asarray(m, dtype=float) for m in (pd.A, pd.B, pd.C, pd.D))
     k_d = n // 2 if disturbance_at is None else disturbance_at
 
     def run(ctrl: Callable[[float, float], float]) -> tuple[FloatArray, FloatArray]:
@@ -236,4 +241,4 @@ def closed_loop_compare(
 
     yfx, ufx = run(fixed_ctrl)
     yfl, ufl = run(float_step)
-    return ClosedLoopResult(np.arange(n) * dt, yfx, yfl, ufx, ufl)
+    return ClosedLoopResult(np.arange(n, dtype=float) * dt, yfx, yfl, ufx, ufl)

@@ -275,7 +275,9 @@ class IntProgram:
         out = rows[list(self.outputs)]
         return LinearModel(nxt[:, :ns], nxt[:, ns:], out[:, :ns], out[:, ns:])
 
-    def compiled(self) -> tuple[tuple[int, tuple[tuple[int, int, int], ...], int, int, int, int, int], ...]:
+    def compiled(
+        self,
+    ) -> tuple[tuple[int, tuple[tuple[int, int, int], ...], int, int, int, int, int], ...]:
         """Statements as plain tuples for the scalar executor."""
         out = []
         for s in self.statements:
@@ -293,7 +295,11 @@ class IntProgram:
             )
         return tuple(out)
 
-    def step_regs(self, regs: list[int], code: tuple[tuple[int, tuple[tuple[int, int, int], ...], int, int, int, int, int], ...]) -> None:
+    def step_regs(
+        self,
+        regs: list[int],
+        code: tuple[tuple[int, tuple[tuple[int, int, int], ...], int, int, int, int, int], ...],
+    ) -> None:
         """Run one sample in place on ``regs`` (inputs already written)."""
         rnd, ovf = self.rounding, self.overflow
         for target, terms, alo, ahi, rs, lo, hi in code:
@@ -425,7 +431,7 @@ def quantize_graph(
     acc_word: int,
     rounding: Rounding,
     overflow: Overflow,
-    bounds: Sequence[float],
+    bounds: Sequence[float] | FloatArray,
     fixed_formats: dict[int, QFormat] | None = None,
     allow_saturation: bool = False,
     guard_bits: int = 0,
@@ -465,13 +471,13 @@ def quantize_graph(
     # states copy their source register: same format
     pending = list(range(len(graph.state_next)))
     for _ in range(len(pending) + 1):
-        left = []
+        left: list[int] = []
         for k in pending:
-            f = fmts[graph.state_next[k]]
-            if f is None:
+            sf = fmts[graph.state_next[k]]
+            if sf is None:
                 left.append(k)
             else:
-                fmts[n_in + k] = f
+                fmts[n_in + k] = sf
         pending = left
         if not pending:
             break

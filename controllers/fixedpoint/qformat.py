@@ -100,7 +100,7 @@ def shift_round_array(x: IntArray, s: int, rounding: Rounding) -> IntArray:
     q = x >> np.int64(s)
     r = x & np.int64((1 << s) - 1)
     up = (r > half) | ((r == half) & ((q & np.int64(1)) == 1))
-    return q + up.astype(np.int64)
+    return np.asarray(q + up.astype(np.int64), dtype=np.int64)
 
 
 def overflow_int(x: int, lo: int, hi: int, overflow: Overflow) -> int:
@@ -117,7 +117,7 @@ def overflow_array(x: IntArray, lo: int, hi: int, overflow: Overflow) -> IntArra
     """Vectorized :func:`overflow_int` on int64 arrays (same bits)."""
     x = np.asarray(x, dtype=np.int64)
     if overflow == "saturate":
-        return np.clip(x, lo, hi)
+        return np.asarray(np.clip(x, lo, hi), dtype=np.int64)
     span = hi - lo + 1
     if span >= 1 << 63:
         return x
@@ -195,7 +195,9 @@ class QFormat:
         return math.ldexp(float(self.max_raw), -self.frac)
 
     @classmethod
-    def for_range(cls, bound: float, word: int, *, signed: bool = True, guard_bits: int = 0) -> QFormat:
+    def for_range(
+        cls, bound: float, word: int, *, signed: bool = True, guard_bits: int = 0
+    ) -> QFormat:
         """The format of ``word`` bits with the most fraction bits that holds ``±bound``.
 
         :param bound: largest magnitude to represent (real units, finite, >= 0).
@@ -284,7 +286,7 @@ class QFormat:
         rounding: Rounding = "nearest",
         overflow: Overflow = "saturate",
     ) -> IntArray:
-        """Vectorized :meth:`quantize` (same bits for |value * 2**frac| < 2**52)."""
+        """Vectorized :meth:`quantize` (same bits for normal floats, |value * 2**frac| < 2**52)."""
         v = np.asarray(values, dtype=np.float64)
         if not np.all(np.isfinite(v)):
             raise ParameterError("cannot quantize non-finite values")
@@ -316,7 +318,9 @@ class QFormat:
         x = shift_round_array(np.asarray(raw, dtype=np.int64), src.frac - self.frac, rounding)
         return self.fit_array(x, overflow)
 
-    def add_array(self, a: npt.ArrayLike, b: npt.ArrayLike, overflow: Overflow = "saturate") -> IntArray:
+    def add_array(
+        self, a: npt.ArrayLike, b: npt.ArrayLike, overflow: Overflow = "saturate"
+    ) -> IntArray:
         """Vectorized :meth:`add`."""
         return self.fit_array(
             np.asarray(a, dtype=np.int64) + np.asarray(b, dtype=np.int64), overflow
@@ -335,4 +339,6 @@ class QFormat:
         if fa.word + fb.word > 63:
             raise ParameterError(f"{fa.name} x {fb.name} products do not fit int64")
         p = np.asarray(a, dtype=np.int64) * np.asarray(b, dtype=np.int64)
-        return self.fit_array(shift_round_array(p, fa.frac + fb.frac - self.frac, rounding), overflow)
+        return self.fit_array(
+            shift_round_array(p, fa.frac + fb.frac - self.frac, rounding), overflow
+        )

@@ -215,7 +215,9 @@ class LinearRealization:
         for k, v in enumerate(values):
             f = self.program.formats[self._n_in + k]
             if not f.contains(int(v)):
-                raise ParameterError(f"state {self.program.names[self._n_in + k]}={v} outside {f.name}")
+                raise ParameterError(
+                    f"state {self.program.names[self._n_in + k]}={v} outside {f.name}"
+                )
             self._regs[self._n_in + k] = int(v)
 
     def step(self, x: int) -> int:
@@ -295,9 +297,13 @@ def _check_discrete(sys: control.LTI) -> None:
         )
 
 
-def _finish(kind: str, graph: FloatGraph, opts: RealizeOptions, in_formats: list[QFormat]) -> LinearRealization:
+def _finish(
+    kind: str, graph: FloatGraph, opts: RealizeOptions, in_formats: list[QFormat]
+) -> LinearRealization:
     n_in = graph.n_in
-    u_max = [opts.u_max if opts.u_max is not None else max(-f.min_value, f.max_value) for f in in_formats]
+    u_max = [
+        opts.u_max if opts.u_max is not None else max(-f.min_value, f.max_value) for f in in_formats
+    ]
     if opts.ranges == "l1":
         bounds = graph.l1_bounds(u_max)
     else:
@@ -347,7 +353,10 @@ def check_quantized_stability(real: LinearRealization) -> None:
             terms[i] = (src, qw[nm], nm)
             g2 = FloatGraph(
                 graph.registers,
-                [FloatStatement(s.target, tuple(terms)) if s is fs else s for s in graph.statements],
+                [
+                    FloatStatement(s.target, tuple(terms)) if s is fs else s
+                    for s in graph.statements
+                ],
                 graph.state_next,
                 graph.outputs,
             )
@@ -443,8 +452,14 @@ def sos(design: Any, *, pairing: str = "nearest", **kwargs: Any) -> LinearRealiz
     nsec = m.shape[0]
     st = []
     for i in range(nsec):
-        st.append([g.add(f"s{i}.x1", "state"), g.add(f"s{i}.x2", "state"),
-                   g.add(f"s{i}.y1", "state"), g.add(f"s{i}.y2", "state")])
+        st.append(
+            [
+                g.add(f"s{i}.x1", "state"),
+                g.add(f"s{i}.x2", "state"),
+                g.add(f"s{i}.y1", "state"),
+                g.add(f"s{i}.y2", "state"),
+            ]
+        )
     nxt: list[int] = []
     src = x
     for i in range(nsec):
@@ -470,6 +485,15 @@ def sos(design: Any, *, pairing: str = "nearest", **kwargs: Any) -> LinearRealiz
     return _finish("sos", g, opts, [opts.in_format])
 
 
+def _psd_sqrt(w: FloatArray) -> FloatArray:
+    """L with L @ L.T = w for a symmetric positive (semi)definite w (eigenvalue clipped)."""
+    ev, vec = np.linalg.eigh((w + w.T) / 2)
+    if ev.max() <= 0:
+        raise ValueError("Gramian is zero")
+    ev = np.clip(ev, ev.max() * 1e-15, None)
+    return np.asarray(vec @ np.diag(np.sqrt(ev)), dtype=float)
+
+
 def _balanced(A: FloatArray, B: FloatArray, C: FloatArray) -> FloatArray | None:
     """Balancing transform T (x = T z), or None when the Gramians do not exist."""
     if A.size and np.max(np.abs(np.linalg.eigvals(A))) >= 1.0 - 1e-9:
@@ -477,11 +501,11 @@ def _balanced(A: FloatArray, B: FloatArray, C: FloatArray) -> FloatArray | None:
     try:
         wc = scipy.linalg.solve_discrete_lyapunov(A, B @ B.T)
         wo = scipy.linalg.solve_discrete_lyapunov(A.T, C.T @ C)
-        lc = np.linalg.cholesky((wc + wc.T) / 2)
-        lo = np.linalg.cholesky((wo + wo.T) / 2)
-    except np.linalg.LinAlgError:
+        lc = _psd_sqrt(wc)
+        lo = _psd_sqrt(wo)
+    except (np.linalg.LinAlgError, ValueError):
         return None
-    u, s, vt = np.linalg.svd(lo.T @ lc)
+    _, s, vt = np.linalg.svd(lo.T @ lc)
     t = lc @ vt.T @ np.diag(s**-0.5)
     return np.asarray(t, dtype=float) if np.all(np.isfinite(t)) else None
 
@@ -500,7 +524,11 @@ def _modal(A: FloatArray) -> FloatArray | None:
         used[i] = True
         if abs(w[i].imag) > 1e-12 * max(1.0, abs(w[i])):
             j = next(
-                (j for j in order if not used[j] and abs(w[j] - np.conj(w[i])) < 1e-9 * max(1.0, abs(w[i]))),
+                (
+                    j
+                    for j in order
+                    if not used[j] and abs(w[j] - np.conj(w[i])) < 1e-9 * max(1.0, abs(w[i]))
+                ),
                 None,
             )
             if j is None:
@@ -511,7 +539,7 @@ def _modal(A: FloatArray) -> FloatArray | None:
         else:
             cols.append(v[:, i].real)
     t = np.column_stack(cols)
-    if np.linalg.cond(t) > 1e10:
+    if np.linalg.cond(t) > 1e13:
         return None
     return np.asarray(t, dtype=float)
 
@@ -565,11 +593,21 @@ def state_space(design: Any, *, form: str = "auto", **kwargs: Any) -> LinearReal
     elif isinstance(design, control.LTI):
         _check_discrete(design)
         ss = control.ss(design)
-        A, B, C, D = (np.atleast_2d(check_finite(mat, "state-space matrix")) for mat in (ss.A, ss.B, ss.C, ss.D))
+        A, B, C, D = (
+            np.atleast_2d(check_finite(mat, "state-space matrix"))
+            for mat in (ss.A, ss.B, ss.C, ss.D)
+        )
     else:
-        raise ParameterError(f"design must be (A, B, C, D) or a discrete LTI system, got {design!r}")
+        raise ParameterError(
+            f"design must be (A, B, C, D) or a discrete LTI system, got {design!r}"
+        )
     n = A.shape[0]
-    if A.shape != (n, n) or B.shape[0] != n or C.shape[1] != n or D.shape != (C.shape[0], B.shape[1]):
+    if (
+        A.shape != (n, n)
+        or B.shape[0] != n
+        or C.shape[1] != n
+        or D.shape != (C.shape[0], B.shape[1])
+    ):
         raise ParameterError(f"inconsistent shapes A{A.shape} B{B.shape} C{C.shape} D{D.shape}")
     cands: list[tuple[str, FloatArray]] = []
     if form in ("auto", "modal"):

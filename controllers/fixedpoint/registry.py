@@ -110,8 +110,6 @@ def parse_qformat(spec: Any) -> QFormat:
     raise ParameterError(f"cannot read a Q format from {spec!r}")
 
 
-
-
 def _design(name: str, params: dict[str, Any]) -> Any:
     """Pop the design keys from ``params`` and return a discrete design for the builders."""
     tf_text = params.pop("tf", None)
@@ -138,8 +136,10 @@ def _design(name: str, params: dict[str, Any]) -> Any:
     elif any(m is not None for m in mats):
         if any(m is None for m in mats):
             raise ParameterError(f"{name}: give all of A, B, C, D")
-        sys = control.ss(*(np.atleast_2d(np.asarray(m, dtype=float)) for m in mats),
-                         0 if domain == "s" else (dt if dt else True))
+        sys = control.ss(
+            *(np.atleast_2d(np.asarray(m, dtype=float)) for m in mats),
+            0 if domain == "s" else (dt if dt else True),
+        )
     else:
         raise ParameterError(f"{name}: no design given (tf, num/den, A/B/C/D or sos_matrix)")
     if domain == "s":

@@ -2,7 +2,8 @@
 
 Examples::
 
-    hil controller report --realization sos --tf "1;0.01 1" --domain s --dt 0.001 --word 16 --out DIR
+    hil controller report --realization sos --tf "1;0.01 1" --domain s --dt 0.001 \\
+        --word 16 --out DIR
     python -m controllers.fixedpoint.report report --yaml controller.yaml --out DIR
 
 The YAML holds one mapping as :func:`controllers.fixedpoint.realization_from_dict` takes it.
@@ -51,7 +52,7 @@ def _add_report_args(r: argparse.ArgumentParser) -> None:
 
 def _spec(args: argparse.Namespace) -> dict[str, Any]:
     if args.yaml is not None:
-        import yaml
+        import yaml  # type: ignore[import-untyped, unused-ignore]
 
         data = yaml.safe_load(args.yaml.read_text(encoding="utf-8"))
         if not isinstance(data, dict):
@@ -96,12 +97,17 @@ def build_report(real: Any, steps: int = 400) -> dict[str, Any]:
         "kind": real.kind,
         "order": real.order,
         "formats": {
-            nm: {"format": f.name, "word": f.word, "frac": f.frac,
-                 "headroom_bits": round(float(real.headroom[i]), 3)}
+            nm: {
+                "format": f.name,
+                "word": f.word,
+                "frac": f.frac,
+                "headroom_bits": round(float(real.headroom[i]), 3),
+            }
             for i, (nm, f) in enumerate(zip(names, real.program.formats, strict=True))
         },
         "accumulators": {
-            names[s.target]: {"frac": s.acc_frac, "word": s.acc_word} for s in real.program.statements
+            names[s.target]: {"frac": s.acc_frac, "word": s.acc_word}
+            for s in real.program.statements
         },
         "min_headroom_bits": round(real.min_headroom(), 3),
         "design_poles": [[round(p.real, 9), round(p.imag, 9)] for p in pz.design_poles],
@@ -111,9 +117,9 @@ def build_report(real: Any, steps: int = 400) -> dict[str, Any]:
         "stable": pz.stable,
         "step_error_lsb": {"max": es.max_lsb, "rms": es.rms_lsb, "mean": es.mean_lsb},
         "noise_error_lsb": {"max": en.max_lsb, "rms": en.rms_lsb, "mean": en.mean_lsb},
-        "limit_cycle": None if lc is None else {
-            "found": lc.found, "amplitude_lsb": lc.max_amplitude_lsb, "period": lc.period
-        },
+        "limit_cycle": None
+        if lc is None
+        else {"found": lc.found, "amplitude_lsb": lc.max_amplitude_lsb, "period": lc.period},
     }
 
 

@@ -259,10 +259,13 @@ def _merge_steps(result: BenchResult, peer_steps: dict[str, Any]) -> None:
             "silent_loss": step["sent"] - received - counted,
             "delivered_fps": received / got["span_s"] if got.get("span_s") else None,
         })
-        saturated = step["offered_fps"] and step["send_fps"] < 0.9 * step["offered_fps"]
+        # a sender that cannot offer the rate is noted, not a loss; the first loss ends it
+        step["sender_saturated"] = bool(
+            step["offered_fps"] and step["send_fps"] < 0.9 * step["offered_fps"]
+        )
         if step["lost"] == 0 and step["delivered_fps"]:
             best = max(best or 0.0, step["delivered_fps"])
-        if step["lost"] or saturated:
+        if step["lost"]:
             break
     result.extra["throughput_to_loss_fps"] = best
 

@@ -105,6 +105,7 @@ _F_ESI = 0x20
 _HELLO_OWN = 0x01
 
 _MAX_DGRAM = _FRAME.size + 64
+_FOREVER_S = 3600.0  # recv(timeout=None) waits in slices of this, s
 
 
 def channel_dir(channel: str, runtime_dir: str | os.PathLike[str] | None = None) -> Path:
@@ -191,13 +192,7 @@ class Hub:
         self.frames = 0
         self._next_id = 1
         self._clients: dict[int, _Client] = {}
-        self.dir.mkdir(parents=True, exist_ok=True, mode=0o700)
-        self._lock_fd = os.open(self.dir / "hub.lock", os.O_RDWR | os.O_CREAT, 0o600)
-        try:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            os.close(self._lock_fd)
-            raise BusError(f"a hilbus hub already serves channel {channel!r} ({self.dir})") from exc
+        self._lock_fd = self._take_lock()
         os.ftruncate(self._lock_fd, 0)
         os.write(self._lock_fd, f"{os.getpid()}\n".encode())
         self.path = str(self.dir / "hub.sock")
@@ -214,6 +209,26 @@ class Hub:
         self._sel = selectors.DefaultSelector()
         self._sel.register(self._sock, selectors.EVENT_READ, None)
         self._closed = False
+
+    def _take_lock(self) -> int:
+        lock_path = self.dir / "hub.lock"
+        while True:
+            self.dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o600)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                os.close(fd)
+                raise BusError(
+                    f"a hilbus hub already serves channel {self.channel!r} ({self.dir})"
+                ) from exc
+            try:
+                same = os.stat(lock_path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                return fd
+            os.close(fd)  # a closing hub removed that file under us: take the new one
 
     @property
     def clients(self) -> int:
@@ -338,7 +353,11 @@ class Hub:
         self._sock.close()
         with contextlib.suppress(OSError):
             os.unlink(self.path)
+        with contextlib.suppress(OSError):
+            os.unlink(self.dir / "hub.lock")  # while still holding it (see _take_lock)
         os.close(self._lock_fd)
+        with contextlib.suppress(OSError):
+            self.dir.rmdir()  # only when no client socket is left in it
 
     def __enter__(self) -> Hub:
         return self
@@ -421,6 +440,7 @@ class LoopbackBus(can.BusABC):
         self._id = 0
         self._closed = False
         self._tx_lock = threading.Lock()
+        self._rx_timeout: float | None = None
         hub_path = str(self._dir / "hub.sock")
         self._rx_path = str(self._dir / f"c-{os.getpid()}-{secrets.token_hex(4)}.sock")
         self._rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -451,7 +471,8 @@ class LoopbackBus(can.BusABC):
             if len(reply) < _CTRL.size or reply[0] != _T_WELCOME:
                 raise can.CanInitializationError(f"unexpected hello reply from hilbus hub {name}")
             _, self._id, self.last_seq = _CTRL.unpack_from(reply)
-            self._rx.setblocking(False)
+            self._rx.settimeout(_FOREVER_S)
+            self._rx_timeout = _FOREVER_S
             self._tx.setblocking(False)
         except BaseException:
             self._close_sockets()
@@ -504,25 +525,26 @@ class LoopbackBus(can.BusABC):
         if self._closed:
             raise can.CanOperationError("hilbus bus is shut down")
         deadline = None if timeout is None else time.monotonic_ns() + int(timeout * 1e9)
+        left = _FOREVER_S if timeout is None else max(0.0, timeout)
         while True:
+            if left != self._rx_timeout:  # the socket's poll-then-recv: two syscalls a frame
+                self._rx.settimeout(left)
+                self._rx_timeout = left
             try:
                 data = self._rx.recv(_MAX_DGRAM)
-            except BlockingIOError:
-                left = None if deadline is None else (deadline - time.monotonic_ns()) / 1e9
-                if left is not None and left <= 0:
-                    return None, False
-                try:
-                    ready = select.select([self._rx], [], [], left)[0]
-                except (OSError, ValueError) as exc:
-                    raise can.CanOperationError(f"hilbus receive failed: {exc}") from exc
-                if not ready and left is not None:
-                    return None, False
-                continue
+            except (TimeoutError, BlockingIOError):
+                if deadline is None:
+                    continue
+                return None, False
             except OSError as exc:
                 raise can.CanOperationError(f"hilbus receive failed: {exc}") from exc
             msg = self._decode(data)
             if msg is not None:
                 return msg, False
+            if deadline is not None:
+                left = max(0.0, (deadline - time.monotonic_ns()) / 1e9)
+                if left == 0.0:
+                    return None, False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send ``msg`` to every bus on the channel (blocks while the hub is busy).

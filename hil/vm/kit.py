@@ -23,6 +23,7 @@ code to the job share and powers off.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import lzma
@@ -74,6 +75,8 @@ VCAN_MTU = 72
 GUEST_RMEM_MAX = 16 * 1024 * 1024
 
 STAMP_NAME = "stamp.json"
+#: Line /init prints on the serial console just before it runs the job (the runner waits for it).
+BOOT_MARKER = "hilgate-init: running job"
 
 
 def default_cache_dir() -> Path:
@@ -282,7 +285,7 @@ IP="chroot $R /usr/bin/env PATH=/usr/sbin:/usr/bin:/sbin:/bin ip"
 $IP link add dev vcan0 type vcan || fail "ip link add dev vcan0 type vcan"
 $IP link set vcan0 mtu {VCAN_MTU} || fail "ip link set vcan0 mtu {VCAN_MTU}"
 $IP link set up vcan0 || fail "ip link set up vcan0"
-say "running job"
+echo "{BOOT_MARKER}" > /dev/console
 chroot $R /bin/sh /run/hilgate/job.sh > $J/output 2>&1 < /dev/null
 echo $? > $J/rc.tmp
 mv $J/rc.tmp $J/rc
@@ -381,21 +384,21 @@ def _run(argv: Sequence[str], *, cwd: Path | None = None, timeout_s: float = 300
 
 
 def _apt_candidates() -> list[tuple[str, str]]:
-    """(package, candidate version) of each ``linux-image-6.1.0-N-amd64`` apt has, newest first."""
+    """[(package, candidate version)] of the newest ``linux-image-6.1.0-N-amd64`` apt has."""
     names = _run(["apt-cache", "search", "--names-only", r"^linux-image-6\.1\.0-[0-9]+-amd64$"])
+    listed = {line.split()[0] for line in names.splitlines() if line.strip()}
     pkgs = sorted(
-        {line.split()[0] for line in names.splitlines() if line.strip()},
-        key=lambda p: int(p.split("-")[4]),
+        (p for p in listed if FALLBACK_PACKAGE_RE.match(p)),
+        key=lambda p: int(p.split("-")[3]),
         reverse=True,
     )
     found: list[tuple[str, str]] = []
     for pkg in pkgs:
-        if not FALLBACK_PACKAGE_RE.match(pkg):
-            continue
         policy = _run(["apt-cache", "policy", pkg])
         m = re.search(r"Candidate:\s*(\S+)", policy)
         if m and m.group(1) != "(none)":
             found.append((pkg, m.group(1)))
+            break  # the newest one with a candidate is all we need
     return found
 
 
@@ -451,6 +454,10 @@ def _expected_stamp(busybox: Path) -> dict[str, object]:
     }
 
 
+def _init_digest(module_files: Sequence[str]) -> str:
+    return hashlib.sha256(render_init(module_files).encode()).hexdigest()
+
+
 def load_kit(cache_dir: Path | None = None) -> Kit | None:
     """The kit in ``cache_dir`` if its stamp matches this code's pins, else None."""
     root = (cache_dir or default_cache_dir()).resolve()
@@ -464,6 +471,9 @@ def load_kit(cache_dir: Path | None = None) -> Kit | None:
         return None
     if any(data.get(k) != v for k, v in _expected_stamp(busybox).items()):
         return None
+    modules = [str(m) for m in data.get("modules", [])]
+    if data.get("init_sha256") != _init_digest(modules):
+        return None  # /init generation changed since this kit was built
     kit = Kit(
         root=root,
         kernel=root / str(data["kernel"]),
@@ -543,6 +553,7 @@ def build_kit(cache_dir: Path | None = None, *, force: bool = False) -> Kit:
         "kernel_package": pkg,
         "kernel_version": ver,
         "modules": list(names),
+        "init_sha256": _init_digest(names),
         "build_s": round(time.monotonic() - t0, 2),
     }
     tmp_stamp = root / (STAMP_NAME + ".tmp")

@@ -21,7 +21,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.vm.errors import VMError, VMTimeoutError
-from hil.vm.kit import TAG_HOSTROOT, TAG_JOB, TAG_WORK, Accel, Kit, build_kit, detect_accel
+from hil.vm.kit import (
+    BOOT_MARKER,
+    TAG_HOSTROOT,
+    TAG_JOB,
+    TAG_WORK,
+    Accel,
+    Kit,
+    build_kit,
+    detect_accel,
+)
 
 #: Kernel command line: serial console, power off (not reboot) on panic, quiet boot.
 KERNEL_CMDLINE = (
@@ -31,6 +40,9 @@ KERNEL_CMDLINE = (
 #: Guest memory (MiB) and virtual CPUs unless ``$HILGATE_VM_MEM_MB`` / ``$HILGATE_VM_CPUS`` say.
 DEFAULT_MEM_MB = 2048
 DEFAULT_CPUS = 2
+#: Longest boot (QEMU start to BOOT_MARKER) before the guest counts as unable to start, seconds;
+#: measured 2.5-4 s under TCG on 2 busy cores.
+BOOT_TIMEOUT_S = float(os.environ.get("HILGATE_VM_BOOT_TIMEOUT_S", "90"))
 #: Python interpreter names mapped to the host's real interpreter (a pyenv shim is a bash
 #: script: each start would cost a shell plus pyenv's lookup, seconds under emulation).
 PYTHON_NAMES = frozenset({"python", "python3", f"python3.{sys.version_info.minor}"})
@@ -221,6 +233,7 @@ def run_in_guest(
         )
         t0 = time.monotonic()
         deadline = t0 + timeout_s
+        boot_deadline = t0 + min(timeout_s, BOOT_TIMEOUT_S)
         pos = 0
         chunks: list[str] = []
 
@@ -245,9 +258,22 @@ def run_in_guest(
             except OSError as exc:
                 raise VMError(f"cannot start {qemu}: {exc}") from exc
             try:
+                booted = False
                 while proc.poll() is None:
                     pump()
-                    if time.monotonic() > deadline:
+                    now = time.monotonic()
+                    if not booted:
+                        booted = BOOT_MARKER in _tail(console_log, 1 << 16)
+                        if not booted and now > boot_deadline:
+                            proc.kill()
+                            proc.wait()
+                            raise VMError(
+                                f"guest did not boot within {now - t0:.0f} s (accel {accel.name}: "
+                                f"{accel.reason}; force another with HILGATE_VM_ACCEL=tcg|kvm)\n"
+                                f"--- QEMU log ---\n{_tail(qemu_log)}\n"
+                                f"--- guest console (tail) ---\n{_tail(console_log)}"
+                            )
+                    if now > deadline:
                         proc.kill()
                         proc.wait()
                         pump()

@@ -39,8 +39,8 @@ int32_t df1_lead_step(df1_lead_state_t *s, int32_t u0)
     df1_lead_word_t nx[2];
     (void)s;
     /* y: acc Q.22 (32 bit) -> Q8.7 */
-    acc = INT64_C(9402) * (int64_t)u0  /* b0 */
-        + INT64_C(-9216) * (int64_t)s->x[0]  /* b1 */
+    acc = ((INT64_C(18804) * (int64_t)u0) >> 1)  /* b0 */
+        + ((INT64_C(-18432) * (int64_t)s->x[0]) >> 1)  /* b1 */
         + INT64_C(26810) * (int64_t)s->x[1];  /* a1 */
     acc = df1_lead_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = df1_lead_rshift(acc, 15, 1);

@@ -48,7 +48,7 @@ int32_t df2t_lead_wrap_step(df2t_lead_wrap_state_t *s, int32_t u0)
     acc = df2t_lead_wrap_rshift(acc, 16, 2);
     n2 = df2t_lead_wrap_wrap(acc, 16);
     /* s1_next: acc Q.25 (32 bit) -> Q4.11 */
-    acc = INT64_C(-9216) * (int64_t)u0  /* b1 */
+    acc = ((INT64_C(-18432) * (int64_t)u0) >> 1)  /* b1 */
         + INT64_C(26810) * (int64_t)n2;  /* a1 */
     acc = df2t_lead_wrap_wrap(acc, 32);
     acc = df2t_lead_wrap_rshift(acc, 14, 2);

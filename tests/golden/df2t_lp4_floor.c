@@ -39,34 +39,34 @@ int32_t df2t_lp4_floor_step(df2t_lp4_floor_state_t *s, int32_t u0)
     df2t_lp4_floor_word_t nx[4];
     (void)s;
     /* y: acc Q.38 (40 bit) -> Q1.14 */
-    acc = INT64_C(1507) * (int64_t)u0  /* b0 */
+    acc = ((INT64_C(24118) * (int64_t)u0) >> 4)  /* b0 */
         + INT64_C(16777216) * (int64_t)s->x[0];  /* s1 */
     acc = df2t_lp4_floor_sat(acc, INT64_C(-549755813888), INT64_C(549755813887));
     acc = df2t_lp4_floor_rshift(acc, 24, 0);
     n5 = df2t_lp4_floor_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* s1_next: acc Q.27 (40 bit) -> Q1.14 */
-    acc = INT64_C(3) * (int64_t)u0  /* b1 */
+    acc = ((INT64_C(24118) * (int64_t)u0) >> 13)  /* b1 */
         + INT64_C(27423) * (int64_t)n5  /* a1 */
         + INT64_C(16384) * (int64_t)s->x[1];  /* s2 */
     acc = df2t_lp4_floor_sat(acc, INT64_C(-549755813888), INT64_C(549755813887));
     acc = df2t_lp4_floor_rshift(acc, 13, 0);
     n6 = df2t_lp4_floor_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* s2_next: acc Q.26 (40 bit) -> Q2.13 */
-    acc = INT64_C(2) * (int64_t)u0  /* b2 */
+    acc = ((INT64_C(18089) * (int64_t)u0) >> 13)  /* b2 */
         + INT64_C(-17396) * (int64_t)n5  /* a2 */
         + INT64_C(8192) * (int64_t)s->x[2];  /* s3 */
     acc = df2t_lp4_floor_sat(acc, INT64_C(-549755813888), INT64_C(549755813887));
     acc = df2t_lp4_floor_rshift(acc, 13, 0);
     n7 = df2t_lp4_floor_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* s3_next: acc Q.27 (40 bit) -> Q2.13 */
-    acc = INT64_C(3) * (int64_t)u0  /* b3 */
+    acc = ((INT64_C(24118) * (int64_t)u0) >> 13)  /* b3 */
         + INT64_C(19791) * (int64_t)n5  /* a3 */
         + INT64_C(4096) * (int64_t)s->x[3];  /* s4 */
     acc = df2t_lp4_floor_sat(acc, INT64_C(-549755813888), INT64_C(549755813887));
     acc = df2t_lp4_floor_rshift(acc, 14, 0);
     n8 = df2t_lp4_floor_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* s4_next: acc Q.29 (40 bit) -> Q0.15 */
-    acc = INT64_C(3) * (int64_t)u0  /* b4 */
+    acc = ((INT64_C(24118) * (int64_t)u0) >> 13)  /* b4 */
         + INT64_C(-17015) * (int64_t)n5;  /* a4 */
     acc = df2t_lp4_floor_sat(acc, INT64_C(-549755813888), INT64_C(549755813887));
     acc = df2t_lp4_floor_rshift(acc, 14, 0);

@@ -39,20 +39,20 @@ int32_t sos_lp4_step(sos_lp4_state_t *s, int32_t u0)
     sos_lp4_word_t nx[8];
     (void)s;
     /* s0.y: acc Q.35 (32 bit) -> Q-6.21 */
-    acc = INT64_C(188) * (int64_t)u0  /* s0.b0 */
-        + INT64_C(377) * (int64_t)s->x[0]  /* s0.b1 */
-        + INT64_C(188) * (int64_t)s->x[1]  /* s0.b2 */
+    acc = ((INT64_C(24118) * (int64_t)u0) >> 7)  /* s0.b0 */
+        + ((INT64_C(24118) * (int64_t)s->x[0]) >> 6)  /* s0.b1 */
+        + ((INT64_C(24118) * (int64_t)s->x[1]) >> 7)  /* s0.b2 */
         + INT64_C(25842) * (int64_t)s->x[2]  /* s0.a1 */
-        + INT64_C(-10287) * (int64_t)s->x[3];  /* s0.a2 */
+        + ((INT64_C(-20575) * (int64_t)s->x[3]) >> 1);  /* s0.a2 */
     acc = sos_lp4_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = sos_lp4_rshift(acc, 14, 1);
     n9 = sos_lp4_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* s1.y: acc Q.28 (32 bit) -> Q1.14 */
     acc = INT64_C(128) * (int64_t)n9  /* s1.b0 */
-        + INT64_C(256) * (int64_t)s->x[4]  /* s1.b1 */
-        + INT64_C(128) * (int64_t)s->x[5]  /* s1.b2 */
+        + ((INT64_C(16384) * (int64_t)s->x[4]) >> 6)  /* s1.b1 */
+        + ((INT64_C(16384) * (int64_t)s->x[5]) >> 7)  /* s1.b2 */
         + INT64_C(29003) * (int64_t)s->x[6]  /* s1.a1 */
-        + INT64_C(-13550) * (int64_t)s->x[7];  /* s1.a2 */
+        + ((INT64_C(-27100) * (int64_t)s->x[7]) >> 1);  /* s1.a2 */
     acc = sos_lp4_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = sos_lp4_rshift(acc, 14, 1);
     n10 = sos_lp4_sat(acc, INT64_C(-32768), INT64_C(32767));

@@ -40,57 +40,57 @@ void ss_mimo_step_vec(ss_mimo_state_t *s, const int32_t *u, int32_t *y)
     (void)s;
     /* y0: acc Q.28 (32 bit) -> Q1.14 */
     acc = INT64_C(-18379) * (int64_t)s->x[0]  /* C[0,0] */
-        + INT64_C(-2592) * (int64_t)s->x[1]  /* C[0,1] */
-        + INT64_C(606) * (int64_t)s->x[2]  /* C[0,2] */
-        + INT64_C(-243) * (int64_t)s->x[3];  /* C[0,3] */
+        + ((INT64_C(20736) * (int64_t)s->x[1]) >> 3)  /* C[0,1] */
+        + ((INT64_C(19394) * (int64_t)s->x[2]) >> 5)  /* C[0,2] */
+        + ((INT64_C(31087) * (int64_t)s->x[3]) >> 7);  /* C[0,3] */
     acc = ss_mimo_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = ss_mimo_rshift(acc, 14, 1);
     n6 = ss_mimo_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* y1: acc Q.29 (32 bit) -> Q0.15 */
     acc = INT64_C(16852) * (int64_t)s->x[0]  /* C[1,0] */
-        + INT64_C(-13995) * (int64_t)s->x[1]  /* C[1,1] */
-        + INT64_C(1701) * (int64_t)s->x[2]  /* C[1,2] */
-        + INT64_C(-556) * (int64_t)s->x[3];  /* C[1,3] */
+        + ((INT64_C(27989) * (int64_t)s->x[1]) >> 1)  /* C[1,1] */
+        + ((INT64_C(27212) * (int64_t)s->x[2]) >> 4)  /* C[1,2] */
+        + ((INT64_C(17792) * (int64_t)s->x[3]) >> 5);  /* C[1,3] */
     acc = ss_mimo_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = ss_mimo_rshift(acc, 14, 1);
     n7 = ss_mimo_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* x0_next: acc Q.29 (32 bit) -> Q1.14 */
     acc = INT64_C(22856) * (int64_t)s->x[0]  /* A[0,0] */
-        + INT64_C(993) * (int64_t)s->x[1]  /* A[0,1] */
-        + INT64_C(246) * (int64_t)s->x[2]  /* A[0,2] */
-        + INT64_C(-133) * (int64_t)s->x[3]  /* A[0,3] */
-        + INT64_C(-124) * (int64_t)u[0]  /* B[0,0] */
-        + INT64_C(-4447) * (int64_t)u[1];  /* B[0,1] */
+        + ((INT64_C(-31762) * (int64_t)s->x[1]) >> 5)  /* A[0,1] */
+        + ((INT64_C(31442) * (int64_t)s->x[2]) >> 7)  /* A[0,2] */
+        + ((INT64_C(16996) * (int64_t)s->x[3]) >> 7)  /* A[0,3] */
+        + ((INT64_C(-31641) * (int64_t)u[0]) >> 8)  /* B[0,0] */
+        + ((INT64_C(-17790) * (int64_t)u[1]) >> 2);  /* B[0,1] */
     acc = ss_mimo_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = ss_mimo_rshift(acc, 15, 1);
     n8 = ss_mimo_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* x1_next: acc Q.29 (32 bit) -> Q1.14 */
-    acc = INT64_C(-1413) * (int64_t)s->x[0]  /* A[1,0] */
+    acc = ((INT64_C(22603) * (int64_t)s->x[0]) >> 4)  /* A[1,0] */
         + INT64_C(26262) * (int64_t)s->x[1]  /* A[1,1] */
-        + INT64_C(2112) * (int64_t)s->x[2]  /* A[1,2] */
-        + INT64_C(-629) * (int64_t)s->x[3]  /* A[1,3] */
-        + INT64_C(-2831) * (int64_t)u[0]  /* B[1,0] */
-        + INT64_C(-58) * (int64_t)u[1];  /* B[1,1] */
+        + ((INT64_C(-16895) * (int64_t)s->x[2]) >> 3)  /* A[1,2] */
+        + ((INT64_C(-20121) * (int64_t)s->x[3]) >> 5)  /* A[1,3] */
+        + ((INT64_C(22649) * (int64_t)u[0]) >> 3)  /* B[1,0] */
+        + ((INT64_C(29608) * (int64_t)u[1]) >> 9);  /* B[1,1] */
     acc = ss_mimo_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = ss_mimo_rshift(acc, 15, 1);
     n9 = ss_mimo_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* x2_next: acc Q.29 (32 bit) -> Q1.14 */
-    acc = INT64_C(1338) * (int64_t)s->x[0]  /* A[2,0] */
-        + INT64_C(-4301) * (int64_t)s->x[1]  /* A[2,1] */
+    acc = ((INT64_C(21408) * (int64_t)s->x[0]) >> 4)  /* A[2,0] */
+        + ((INT64_C(17205) * (int64_t)s->x[1]) >> 2)  /* A[2,1] */
         + INT64_C(28432) * (int64_t)s->x[2]  /* A[2,2] */
-        + INT64_C(2658) * (int64_t)s->x[3]  /* A[2,3] */
-        + INT64_C(-782) * (int64_t)u[0]  /* B[2,0] */
-        + INT64_C(255) * (int64_t)u[1];  /* B[2,1] */
+        + ((INT64_C(-21264) * (int64_t)s->x[3]) >> 3)  /* A[2,3] */
+        + ((INT64_C(-25016) * (int64_t)u[0]) >> 5)  /* B[2,0] */
+        + ((INT64_C(32651) * (int64_t)u[1]) >> 7);  /* B[2,1] */
     acc = ss_mimo_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = ss_mimo_rshift(acc, 15, 1);
     n10 = ss_mimo_sat(acc, INT64_C(-32768), INT64_C(32767));
     /* x3_next: acc Q.29 (32 bit) -> Q1.14 */
-    acc = INT64_C(-4032) * (int64_t)s->x[0]  /* A[3,0] */
-        + INT64_C(5542) * (int64_t)s->x[1]  /* A[3,1] */
-        + INT64_C(12558) * (int64_t)s->x[2]  /* A[3,2] */
+    acc = ((INT64_C(32259) * (int64_t)s->x[0]) >> 3)  /* A[3,0] */
+        + ((INT64_C(22169) * (int64_t)s->x[1]) >> 2)  /* A[3,1] */
+        + ((INT64_C(-25115) * (int64_t)s->x[2]) >> 1)  /* A[3,2] */
         + INT64_C(18021) * (int64_t)s->x[3]  /* A[3,3] */
-        + INT64_C(1194) * (int64_t)u[0]  /* B[3,0] */
-        + INT64_C(-752) * (int64_t)u[1];  /* B[3,1] */
+        + ((INT64_C(-19104) * (int64_t)u[0]) >> 4)  /* B[3,0] */
+        + ((INT64_C(24052) * (int64_t)u[1]) >> 5);  /* B[3,1] */
     acc = ss_mimo_sat(acc, INT64_C(-2147483648), INT64_C(2147483647));
     acc = ss_mimo_rshift(acc, 15, 1);
     n11 = ss_mimo_sat(acc, INT64_C(-32768), INT64_C(32767));
