@@ -57,8 +57,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     g.add_argument("--realtime", dest="mode", action="store_const", const="realtime",
                    help="every process paces itself on the monotonic clock")
     p.add_argument("--out", type=Path, help="run directory (default ./runs/NAME-TIME)")
-    p.add_argument("--bus", help="bus connection string (default: socketcan:vcan0 if present, "
-                   "else a python-can-remote relay on 127.0.0.1); env HIL_BUS")
+    p.add_argument("--bus", help="bus connection string, or 'hub' (start a hilbus hub), "
+                   "'relay' (start a python-can-remote relay on 127.0.0.1); default auto = "
+                   "socketcan:vcan0 if present, else hub; env HIL_BUS")
     p.add_argument("--mavlink", help="gateway MAVLink endpoint (default udpin:127.0.0.1:FREE); "
                    "env HIL_MAVLINK")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
@@ -135,15 +136,25 @@ def _cmd_up(a: argparse.Namespace) -> int:
 
 
 def _add_bus(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("bus", help="run the python-can-remote relay (a software CAN bus)",
-                       description="Relay CAN frames among WebSocket clients like a real bus; "
-                       "clients connect with remote:ws://HOST:PORT/.")
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=54701, help="TCP port (default 54701)")
+    p = sub.add_parser("bus", help="run a software CAN bus (relay or hilbus hub)",
+                       description="remote: the python-can-remote relay, clients connect with "
+                       "remote:ws://HOST:PORT/. hilbus: hilgate's loopback hub (Unix datagram "
+                       "sockets, one global frame order), clients connect with hilbus:CHANNEL.")
+    p.add_argument("--kind", choices=("remote", "hilbus"), default="remote",
+                   help="remote: python-can-remote relay (WebSocket); hilbus: loopback hub")
+    p.add_argument("--host", default="127.0.0.1", help="relay bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=54701, help="relay TCP port (default 54701)")
+    p.add_argument("--channel", default="hil", help="hilbus channel name (default hil)")
+    p.add_argument("--runtime-dir", default=None, help="hilbus runtime directory")
     p.set_defaults(func=_cmd_bus)
 
 
 def _cmd_bus(a: argparse.Namespace) -> int:
+    if a.kind == "hilbus":
+        from hil.bus.loopback import serve_hub
+
+        serve_hub(a.channel, runtime_dir=a.runtime_dir)
+        return 0
     from hil.bus.relay import serve
 
     serve(a.host, a.port)

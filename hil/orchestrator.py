@@ -25,6 +25,7 @@ from typing import Any
 import can
 
 from hil.bus.connection import open_bus
+from hil.bus.loopback import HubProcess
 from hil.bus.relay import RelayProcess, free_port
 from hil.errors import ConfigError, HilError, PeerTimeoutError, ProcessError
 from hil.gcs import GroundStation
@@ -49,8 +50,8 @@ log = logging.getLogger(__name__)
 
 
 def default_bus() -> str:
-    """``socketcan:vcan0`` when the kernel has it, else ``auto`` (start a relay)."""
-    return "socketcan:vcan0" if Path("/sys/class/net/vcan0").exists() else "auto"
+    """``socketcan:vcan0`` when the kernel has it, else ``hub`` (start a hilbus hub)."""
+    return "socketcan:vcan0" if Path("/sys/class/net/vcan0").exists() else "hub"
 
 
 def gcs_side(gateway_conn: str) -> str:
@@ -164,7 +165,7 @@ class Rig:
         self.out = out_dir
         self.lockstep = lockstep
         self.procs = ProcessGroup()
-        self.relay: RelayProcess | None = None
+        self.relay: RelayProcess | HubProcess | None = None
         self.bus_conn = ""
         self.gateway_conn = ""
         self.gcs: GroundStation | None = None
@@ -180,8 +181,11 @@ class Rig:
         bus = self.settings.bus
         if bus == "auto":
             bus = default_bus()
-        if bus == "auto":
+        if bus == "relay":  # python-can-remote: interoperable (WebSocket), slower
             self.relay = RelayProcess(log_path=out / "relay.log").start()
+            bus = self.relay.conn
+        elif bus == "hub":  # hilbus: one global frame order, ~3x faster round trips
+            self.relay = HubProcess(log_path=out / "hub.log").start()
             bus = self.relay.conn
         self.bus_conn = bus
         mav = self.settings.mavlink

@@ -54,8 +54,9 @@ def wait_for_port(host: str, port: int, timeout_s: float = 10.0) -> None:
 def serve(host: str = LOOPBACK, port: int = DEFAULT_PORT, channel: str = "hil") -> None:
     """Run the relay in this process until SIGTERM/SIGINT.
 
-    Every client gets a python-can virtual bus on ``channel``; the virtual bus delivers each
-    frame to every other client in one global order, as a real bus does.
+    Every client gets a python-can virtual bus on ``channel``. Frames from one client stay in
+    order; frames from concurrent clients may reach receivers in different orders (python-can's
+    VirtualBus has no delivery lock) — use hilbus where one global order matters.
     """
     if host not in ("127.0.0.1", "::1", "localhost") and not os.environ.get("HIL_ALLOW_REMOTE"):
         raise ConfigError(
