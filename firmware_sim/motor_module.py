@@ -44,6 +44,7 @@ class MotorModule(McuNode):
     """The motor module firmware (see the module docstring)."""
 
     firmware = "motor_module"
+    tick_frames = ("MOTOR_SPEED",)
 
     def __init__(self, node_id: int, params: ParamStore, period_s: float = 1e-3, **kw: object)\
             -> None:

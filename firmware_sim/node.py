@@ -94,6 +94,8 @@ class McuNode(ABC):
     """
 
     firmware: str = ""
+    #: In lockstep the node ticks when one of these frames (addressed to it) arrives.
+    tick_frames: tuple[str, ...] = ()
 
     def __init__(
         self,

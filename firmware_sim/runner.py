@@ -37,6 +37,9 @@ log = logging.getLogger(__name__)
 # Firmware name → (module, class); imported only when asked for.
 FIRMWARES: dict[str, tuple[str, str]] = {
     "motor_module": ("firmware_sim.motor_module", "MotorModule"),
+    "cmg_controller": ("firmware_sim.cmg_firmware", "CMGController"),
+    "os4_imu": ("firmware_sim.imu_node", "IMUNode"),
+    "os4_attitude": ("firmware_sim.attitude_node", "AttitudeNode"),
 }
 
 IDLE_STATUS_S = 2.0
@@ -110,7 +113,8 @@ class NodeRunner:
         self._stop = False
         codec = node.codec
         self._sim_status_id = codec.frame_id("SIM_STATUS", 0)
-        self._sensor_ids = {codec.frame_id("MOTOR_SPEED", node.node_id)}
+        self._sensor_ids = {codec.frame_id(name, node.node_id) for name in node.tick_frames}
+        self._tick_names = frozenset(node.tick_frames)
         bus.set_filters([
             {"can_id": node.node_id, "can_mask": 0x00F, "extended": False},
             {"can_id": 0, "can_mask": 0x00F, "extended": False},
@@ -194,7 +198,7 @@ class NodeRunner:
                 last_plant = now
             node.receive(msg)
             consumed = node.service()
-            if is_sensor and any(f.name == "MOTOR_SPEED" for f in consumed):
+            if is_sensor and any(f.name in self._tick_names for f in consumed):
                 node.tick()
                 last_status = now
             self.flush()

@@ -90,13 +90,15 @@ class CanSide:
         self.request_timeout_s = request_timeout_s
         self.malformed = 0
         self.frames_rx = 0
-        self._seq = 0
+        self._seq: dict[int, int] = {}
         self._pending: deque[Frame] = deque()
         self._new_nodes: deque[int] = deque()
+        self.listeners: list[Callable[[Frame], None]] = []
 
-    def _next_seq(self) -> int:
-        self._seq = (self._seq + 1) & 0xFF
-        return self._seq
+    def _next_seq(self, node: int) -> int:
+        """Per-node request sequence numbers: a node's traffic never depends on another's."""
+        seq = self._seq[node] = (self._seq.get(node, 0) + 1) & 0xFF
+        return seq
 
     def send(self, name: str, node: int, **signals: int) -> None:
         """Encode and send one frame."""
@@ -114,6 +116,8 @@ class CanSide:
             self.malformed += 1
             return None
         self._dispatch(f)
+        for listener in self.listeners:
+            listener(f)
         return f
 
     def _dispatch(self, f: Frame) -> None:
@@ -146,7 +150,7 @@ class CanSide:
         when their boot heartbeat went out before the gateway listened."""
         for nid in range(1, 16):
             if nid not in self.nodes:
-                self.send("PARAM_REQ", nid, op=0, index=0, seq=self._next_seq(), value=0)
+                self.send("PARAM_REQ", nid, op=0, index=0, seq=0, value=0)
 
     def take_new_nodes(self) -> list[int]:
         """Nodes seen for the first time since the last call."""
@@ -170,7 +174,7 @@ class CanSide:
 
         :raises PeerTimeoutError: no answer in time.
         """
-        self.send("PARAM_REQ", node, op=op, index=index, seq=self._next_seq(), value=value)
+        self.send("PARAM_REQ", node, op=op, index=index, seq=self._next_seq(node), value=value)
         return self._await(
             lambda f: f.name == "PARAM_RESP" and f.node == node and f["index"] == index,
             f"PARAM_RESP from node {node} index {index}",
@@ -183,7 +187,7 @@ class CanSide:
         index, count = 0, 1
         while index < count:
             parts: dict[int, bytes] = {}
-            self.send("PARAM_REQ", node, op=2, index=index, seq=self._next_seq(), value=0)
+            self.send("PARAM_REQ", node, op=2, index=index, seq=self._next_seq(node), value=0)
 
             def is_answer(f: Frame, i: int = index) -> bool:
                 if f.node != node or f.name not in ("PARAM_NAME", "PARAM_RESP") or \
@@ -192,7 +196,9 @@ class CanSide:
                 if f.name == "PARAM_NAME":
                     parts[f["part"]] = bytes(f[f"c{k}"] for k in range(6))
                     return False
-                return f.name == "PARAM_RESP"
+                # op 2 sends the name first: a PARAM_RESP without it answers something else
+                # (a discovery probe), not this request
+                return f.name == "PARAM_RESP" and (len(parts) == 3 or f["status"] != 0)
 
             resp = self._await(is_answer, f"parameter {index} of node {node}")
             if resp["status"] != ParamStatus.OK:
@@ -216,7 +222,7 @@ class CanSide:
 
     def command(self, node: int, command: int, arg: int = 0) -> AckResult:
         """Send NODE_CMD and return the node's CMD_ACK result."""
-        seq = self._next_seq()
+        seq = self._next_seq(node)
         self.send("NODE_CMD", node, command=command, seq=seq, arg=arg)
         f = self._await(
             lambda f: f.name == "CMD_ACK" and f.node == node and f["seq"] == seq
@@ -234,7 +240,7 @@ class CanSide:
 
     def setpoint(self, node: int, setpoint: int, *, ack: bool = True) -> AckResult | None:
         """Send a speed setpoint (counts/tick); with ``ack`` wait for the node's CMD_ACK."""
-        seq = self._next_seq()
+        seq = self._next_seq(node)
         self.send("MOTOR_SETPOINT", node, setpoint=setpoint, seq=seq, ack_req=int(ack))
         info = self.nodes.get(node)
         if info is not None:

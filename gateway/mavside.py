@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import common as mav
 from firmware_sim.eeprom import ParamStatus
 from firmware_sim.node import AckResult, NodeCommand, NodeState
 from gateway.canside import CanSide, NodeInfo, ParamEntry
+from gateway.extensions import load_extensions
 from hil.errors import PeerTimeoutError
 from hil.mavlink import connect
 
@@ -122,6 +123,9 @@ class MavlinkService:
         self._next_text = now
         self._boot = now
         can.on_event = self.statustext
+        self.extensions = load_extensions(self)
+        for ext in self.extensions:
+            can.listeners.append(ext.on_frame)
 
     # --- helpers --------------------------------------------------------------------------
     def statustext(self, severity: int, text: str) -> None:
@@ -182,17 +186,24 @@ class MavlinkService:
                 self.bad_packets += 1
                 continue
             handler = getattr(self, f"_on_{mtype.lower()}", None)
-            if handler is not None:
-                try:
+            try:
+                if handler is not None:
                     handler(msg)
-                except PeerTimeoutError as exc:
-                    self.statustext(3, f"CAN timeout: {exc}"[:50])
+                else:
+                    for ext in self.extensions:
+                        if ext.on_message(msg):
+                            break
+            except PeerTimeoutError as exc:
+                self.statustext(3, f"CAN timeout: {exc}"[:50])
         for nid in self.can.take_new_nodes():
             try:
                 self.can.load_params(nid)
             except PeerTimeoutError as exc:
                 self.statustext(3, f"node {nid}: param table: {exc}"[:50])
-        self._periodic(time.monotonic())
+        now = time.monotonic()
+        self._periodic(now)
+        for ext in self.extensions:
+            ext.periodic(now)
 
     def _periodic(self, now: float) -> None:
         if (not self.ready or not self._probed) and now >= self._next_probe:
@@ -312,6 +323,11 @@ class MavlinkService:
             elif cmd == mav.MAV_CMD_DO_MOTOR_TEST:
                 self._ack(msg, self._motor_test(msg))
             else:
+                for ext in self.extensions:
+                    result = ext.on_command(msg)
+                    if result is not None:
+                        self._ack(msg, result)
+                        return
                 self._ack(msg, mav.MAV_RESULT_UNSUPPORTED)
         except PeerTimeoutError as exc:
             self.statustext(3, f"command {cmd}: {exc}"[:50])

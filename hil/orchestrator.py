@@ -29,19 +29,11 @@ from hil.bus.loopback import HubProcess
 from hil.bus.relay import RelayProcess, free_port
 from hil.errors import ConfigError, HilError, PeerTimeoutError, ProcessError
 from hil.gcs import GroundStation
-from hil.outputs import (
-    LoggedFrame,
-    build_timeseries,
-    evaluate,
-    write_can_log,
-    write_json,
-    write_report_png,
-    write_timeseries_csv,
-)
+from hil.analysis import RunContext, analyzer_for
+from hil.outputs import LoggedFrame, write_can_log, write_json
 from hil.plant_node import FREE_RUN, SimCommand, SimState
 from hil.procs import ProcessGroup
 from hil.protocol.codec import Codec
-from hil.reference import motor_reference
 from hil.scenario import RunSettings, Scenario, Step
 
 __all__ = ["BusLogger", "RunResult", "Rig", "run_scenario"]
@@ -377,25 +369,13 @@ def run_scenario(
         results["exit_codes"] = rig.close()
     results["statustext"] = statustexts
     write_can_log(out / "can.log", frames)
-    ts = build_timeseries(frames, sc.period_s, sc.nodes[0].id, out / "plant.csv")
-    write_timeseries_csv(out / "timeseries.csv", ts)
-    schedule = None
-    if not lockstep:  # compare the loop against the instants the setpoints really arrived
-        sp = ts["setpoint"]
-        schedule = [(int(ts["step"][i]), int(sp[i])) for i in range(len(sp))
-                    if i == 0 or sp[i] != sp[i - 1]]
-    ref = motor_reference(sc, sc.nodes[0].id, schedule=schedule)
-    readback = None
-    if "param_set" in results:
-        readback = all(abs(v["read_back"] - v["requested"]) <= 2.0 ** -9 * max(1, abs(
-            v["requested"])) for v in results["param_set"].values())
-    metrics = evaluate(sc, ts, ref, readback_ok=readback)
+    metrics = analyzer_for(sc.plant_model).analyze(
+        RunContext(sc, frames, out, results, lockstep))
     metrics["run"] = {k: v for k, v in results.items() if k != "params"}
     metrics["run"]["frames_logged"] = len(frames)
     metrics["run"]["total_wall_s"] = time.monotonic() - wall0
     metrics["run"]["params_fetched"] = len(results.get("params", {}))
     write_json(out / "metrics.json", metrics)
-    write_report_png(out / "report.png", sc, ts, ref, metrics)
     return RunResult(out, bool(metrics["pass"]), metrics)
 
 

@@ -87,9 +87,9 @@ class PlantRunner:
         self._record_file: IO[str] | None = None
         self._writer: csv.writer | None = None  # type: ignore[valid-type]
         self._ctl_id = self.codec.frame_id("SIM_CONTROL", 0)
-        keys = model.actuator_keys()
-        self._wanted = keys
-        bases = {self.codec.frame_id(name, 0) for name, _ in keys}
+        names = {name for name, _ in model.actuator_keys()} | set(model.barrier_frames())
+        self._masks = {name: self.codec.seq_mask(name) for name in names}
+        bases = {self.codec.frame_id(name, 0) for name in names}
         bus.set_filters(
             [{"can_id": b, "can_mask": 0x7F0, "extended": False} for b in sorted(bases)]
             + [{"can_id": self._ctl_id, "can_mask": 0x7FF, "extended": False}]
@@ -152,8 +152,12 @@ class PlantRunner:
                 continue
             next_beat = time.monotonic() + PAUSED_HEARTBEAT_S
             self._record()
-            self._send_samples()
-            self._barrier()
+            for frames, keys in self.model.stages(self.step):
+                for sf in frames:
+                    self.bus.send(self.codec.encode(sf.name, sf.node, **sf.signals))
+                self._barrier(keys)
+                if self._stop:
+                    break
             if self._stop:
                 break
             self.model.advance(self.period_s)
@@ -162,9 +166,8 @@ class PlantRunner:
                 self._send_status(SimState.PAUSED)
         self._send_status(SimState.FINISHED)
 
-    def _barrier(self) -> None:
-        seq = self.step & 0xFFFF
-        missing = set(self._wanted)
+    def _barrier(self, keys: frozenset[tuple[str, int]]) -> None:
+        missing = set(keys)
         deadline = time.monotonic() + self.barrier_timeout_s
         while missing and not self._stop:
             remaining = deadline - time.monotonic()
@@ -180,11 +183,11 @@ class PlantRunner:
             if f is None:
                 continue
             key = (f.name, f.node)
-            if key in missing and f.signals.get("seq") == seq:
+            if key in missing and f.signals.get("seq") == self.step & self._masks[f.name]:
                 self.model.apply(f)
                 missing.discard(key)
-            elif key in self._wanted:
-                self.barrier_waits += 1  # a stale frame (earlier step): ignore
+            else:
+                self.barrier_waits += 1  # a stale frame (earlier step) or not awaited: ignore
 
     # --- real time ---------------------------------------------------------------------------
     def run_realtime(self, duration_s: float | None = None, *, autostart: bool = False) -> None:

@@ -122,14 +122,6 @@ _TOP = {
     "name", "description", "rate_hz", "duration_s", "mode", "bus", "mavlink", "plant", "nodes",
     "timeline", "checks",
 }
-CHECKS = {
-    "settle_time_s": "largest settling time after a setpoint step, s",
-    "settle_band_counts": "settling band around the setpoint, counts/tick",
-    "overshoot_pct": "largest overshoot, % of the step",
-    "sse_counts": "largest steady-state error, counts/tick",
-    "vs_reference_rms_counts": "largest RMS difference from the float reference, counts/tick",
-    "param_readback": "1: every param_set must read back over CAN",
-}
 
 
 class _Ctx:
@@ -254,10 +246,13 @@ def load_scenario(ref: str | Path) -> Scenario:
         steps.append(Step(t, act, _plain(args), s.line))
     checks_raw = ctx.get(doc, "checks", _Map, "", default=_Map())
     checks: dict[str, float] = {}
-    for k, v in checks_raw.items():
-        if k not in CHECKS:
+    from hil.analysis import checks_for  # the plant family's analyzer names its checks
+
+    known = checks_for(plant_model)
+    for k in checks_raw:
+        if k not in known:
             raise ctx.err(checks_raw.lines[k], f"checks.{k}",
-                          f"unknown check; known: {', '.join(sorted(CHECKS))}")
+                          f"unknown check; known: {', '.join(sorted(known))}")
         checks[k] = float(ctx.get(checks_raw, k, float, "checks."))
     return Scenario(
         name=name,

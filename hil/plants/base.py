@@ -56,6 +56,22 @@ class PlantModel(ABC):
     def truth(self) -> dict[str, float]:
         """The true signals (SI units) for the time-series record."""
 
+    def stages(self, step: int) -> list[tuple[list[SensorFrame], frozenset[tuple[str, int]]]]:
+        """Lockstep: the frames of sample ``step`` in stages, each with the frames to wait for
+        (matched on their ``seq`` signal = step, modulo its width) before the next stage.
+
+        The default is one stage: all sensor frames, then every actuator frame. A cascade of
+        nodes (IMU → attitude controller → motor modules) stays deterministic with zero delay
+        by staging: send the IMU frame, wait for the attitude setpoints; send the speed frames,
+        wait for the PWM frames.
+        """
+        return [(self.sample(step), self.actuator_keys())]
+
+    def barrier_frames(self) -> tuple[str, ...]:
+        """Names of frames :meth:`stages` waits on that are not actuator frames (the plant's
+        bus filter lets them through)."""
+        return ()
+
     def actuators_lost(self) -> None:  # noqa: B027 - optional hook
         """Called when actuator frames stop arriving in real time (hold last input by default)."""
 
@@ -63,6 +79,8 @@ class PlantModel(ABC):
 # Model name → (module, class), imported only when asked for (as python-can's BACKENDS table).
 PLANTS: dict[str, tuple[str, str]] = {
     "os4_motor": ("hil.plants.motor", "OS4MotorPlant"),
+    "cmg_ecp750": ("hil.plants.cmg_io", "CMGBusPlant"),
+    "os4_bench": ("hil.plants.os4", "OS4BenchPlant"),
 }
 
 

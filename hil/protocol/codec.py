@@ -71,10 +71,27 @@ class BadFrame:
 
 @cache
 def load_database() -> cantools.database.can.Database:
-    """The protocol's DBC, loaded once from package data."""
-    text = importlib.resources.files("hil.protocol").joinpath("hilgate.dbc").read_text("utf-8")
-    db = cantools.database.load_string(text, database_format="dbc", strict=True)
-    assert isinstance(db, cantools.database.can.Database)
+    """The protocol: ``hilgate.dbc`` (core frames) merged with every other ``*.dbc`` shipped in
+    :mod:`hil.protocol` (one file per frame family: ``cmg.dbc``, ``os4.dbc``...), loaded once.
+
+    :raises ProtocolError: two files define the same frame ID or name.
+    """
+    root = importlib.resources.files("hil.protocol")
+    names = sorted(p.name for p in root.iterdir() if p.name.endswith(".dbc"))
+    names.remove("hilgate.dbc")
+    db = cantools.database.can.Database(strict=True)
+    for name in ["hilgate.dbc", *names]:
+        text = root.joinpath(name).read_text("utf-8")
+        try:
+            part = cantools.database.load_string(text, database_format="dbc", strict=True)
+        except Exception as exc:  # cantools raises several unrelated types on a bad file
+            raise ProtocolError(f"{name}: {exc}") from exc
+        assert isinstance(part, cantools.database.can.Database)
+        clash = {m.frame_id for m in part.messages} & {m.frame_id for m in db.messages} or \
+            {m.name for m in part.messages} & {m.name for m in db.messages}
+        if clash:
+            raise ProtocolError(f"{name} redefines frames already defined: {sorted(clash)}")
+        db.add_dbc_string(text)
     return db
 
 
@@ -93,6 +110,13 @@ class Codec:
                 raise ProtocolError(f"DBC message {msg.name}: id {msg.frame_id:#x} has node bits")
             self._by_base[msg.frame_id] = msg
             self._by_name[msg.name] = msg
+
+    def seq_mask(self, name: str) -> int:
+        """Bit mask of frame ``name``'s ``seq`` signal (0 when it has none)."""
+        for sig in self._by_name[name].signals:
+            if sig.name == "seq":
+                return int((1 << sig.length) - 1)
+        return 0
 
     def frame_id(self, name: str, node: int) -> int:
         """The arbitration ID of frame ``name`` for ``node``."""

@@ -1,0 +1,72 @@
+"""Gateway extensions: MAVLink behaviour for one family of nodes (CMG, OS4 bench...).
+
+An extension sees every decoded CAN frame, may handle MAVLink messages and COMMAND_LONGs the
+core does not, and runs periodic duties (telemetry). The core loads every extension in
+:data:`EXTENSIONS`; each acts only on its own frames, so loading all is harmless.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from typing import TYPE_CHECKING, Any
+
+from hil.protocol.codec import Frame
+
+if TYPE_CHECKING:
+    from gateway.mavside import MavlinkService
+
+__all__ = ["EXTENSIONS", "GatewayExtension", "load_extensions"]
+
+log = logging.getLogger(__name__)
+
+# name → "module:Class"
+EXTENSIONS: dict[str, str] = {
+    "cmg": "gateway.ext_cmg:CMGExtension",
+    "os4": "gateway.ext_os4:OS4Extension",
+}
+
+
+class GatewayExtension:
+    """Base class; override what the family needs.
+
+    ``self.svc`` is the MAVLink service: ``svc.mav`` sends MAVLink (``svc.mav.attitude_send``),
+    ``svc.can`` is the CAN side (``svc.can.send(name, node, **signals)``, ``svc.can.nodes``,
+    ``svc.can.param_request``...), ``svc.statustext(severity, text)`` queues a STATUSTEXT.
+    """
+
+    name = ""
+
+    def __init__(self, svc: MavlinkService) -> None:
+        self.svc = svc
+
+    def on_frame(self, frame: Frame) -> None:
+        """Every decoded CAN frame the gateway receives."""
+
+    def on_message(self, msg: Any) -> bool:
+        """A MAVLink message the core did not handle; True if handled."""
+        return False
+
+    def on_command(self, msg: Any) -> int | None:
+        """A COMMAND_LONG the core does not know: return the MAV_RESULT, or None if not ours."""
+        return None
+
+    def periodic(self, now: float) -> None:
+        """Called every loop pass with the monotonic time, s."""
+
+
+def load_extensions(svc: MavlinkService, names: list[str] | None = None) -> list[GatewayExtension]:
+    """Instantiate the extensions ``names`` (default: all whose module exists)."""
+    out: list[GatewayExtension] = []
+    for name, target in EXTENSIONS.items():
+        if names is not None and name not in names:
+            continue
+        module, cls_name = target.split(":")
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name == module and names is None:
+                continue  # not part of this build
+            raise
+        out.append(getattr(mod, cls_name)(svc))
+    return out
