@@ -202,10 +202,7 @@ class IntPID:
         dy = measurement - self._y_prev
         dy = INT16_MIN if dy < INT16_MIN else INT16_MAX if dy > INT16_MAX else dy
         dr = -self.kd * dy
-        if self.d_shift:
-            d = self._d + ((dr - self._d) >> self.d_shift)
-        else:
-            d = dr
+        d = self._d + ((dr - self._d) >> self.d_shift) if self.d_shift else dr
         d = INT32_MIN if d < INT32_MIN else INT32_MAX if d > INT32_MAX else d
         self._d = d
         acc = p + ic + d

@@ -9,8 +9,10 @@ FAULT. Gains are raw Q5.10 (``frac_bits`` = 10): KP 10240 means 10.0 duty counts
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
+from controllers.fixedpoint.registry import FirmwareController
 from controllers.pid import IntPID, PIDGains
 from firmware_sim.eeprom import (
     PTYPE_INT16,
@@ -46,9 +48,19 @@ class MotorModule(McuNode):
     firmware = "motor_module"
     tick_frames = ("MOTOR_SPEED",)
 
-    def __init__(self, node_id: int, params: ParamStore, period_s: float = 1e-3, **kw: object)\
-            -> None:
-        super().__init__(node_id, params, period_s, **kw)  # type: ignore[arg-type]
+    def __init__(
+        self,
+        node_id: int,
+        params: ParamStore,
+        period_s: float = 1e-3,
+        *,
+        fifo_depth: int = 16,
+        controller: Mapping[str, Any] | None = None,
+    ) -> None:
+        """``controller``: a realization of the fixed-point toolchain by name (a scenario
+        node's ``controller: {realization: sos, tf: ..., ...}``) run instead of the built-in
+        integer PID; then the KP/KI/KD parameters do not apply to it."""
+        super().__init__(node_id, params, period_s, fifo_depth=fifo_depth)
         p = params.get
         self.pid = IntPID(
             PIDGains(p("KP"), p("KI"), p("KD"), GAIN_FRAC),
@@ -57,6 +69,11 @@ class MotorModule(McuNode):
             i_limit=p("I_LIM"),
             d_shift=p("D_SHIFT"),
         )
+        self.law: FirmwareController = self.pid
+        if controller is not None:
+            from controllers.fixedpoint import controller_from_dict
+
+            self.law = controller_from_dict(controller)
         self.setpoint = 0
         self.speed = 0
         self.speed_seq = 0
@@ -93,7 +110,7 @@ class MotorModule(McuNode):
         self._cache()
 
     def on_arm(self) -> None:
-        self.pid.reset()
+        self.law.reset()
         self.since_setpoint = 0
         self.since_speed = 0
 
@@ -118,7 +135,7 @@ class MotorModule(McuNode):
 
     def safe_outputs(self) -> None:
         self.duty = 0
-        self.pid.reset()
+        self.law.reset()
         if not self._in_control:  # outside a tick: drive the output low now, don't wait
             self.send_actuator("MOTOR_PWM", seq=self.speed_seq, duty=0,
                                flags=2 if self.state == NodeState.FAULT else 0)
@@ -140,7 +157,8 @@ class MotorModule(McuNode):
             elif self.setpoint_watchdog and self.wdg_sp and self.since_setpoint > self.wdg_sp:
                 self.enter_fault(Fault.SETPOINT_TIMEOUT)
             else:
-                self.duty = self.pid.step(self.setpoint, self.speed)
+                duty = self.law.step(self.setpoint, self.speed)
+                self.duty = 0 if duty < 0 else 1023 if duty > 1023 else duty
                 cycles = 3 * self.cycles.mul16 + 14 * self.cycles.alu32
         else:
             self.duty = 0

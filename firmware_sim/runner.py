@@ -19,6 +19,7 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 from types import FrameType
 
 import can
@@ -27,7 +28,6 @@ from firmware_sim.eeprom import ParamStore
 from firmware_sim.node import Fault, McuNode, NodeState
 from hil.bus.connection import open_bus
 from hil.errors import ConfigError
-from hil.protocol.codec import Codec
 from hil.timing import Pacer
 
 __all__ = ["FIRMWARES", "NodeRunner", "make_node"]
@@ -46,11 +46,18 @@ IDLE_STATUS_S = 2.0
 
 
 def make_node(
-    firmware: str, node_id: int, *, store: Path | None = None, period_s: float = 1e-3
+    firmware: str,
+    node_id: int,
+    *,
+    store: Path | None = None,
+    period_s: float = 1e-3,
+    options: dict[str, Any] | None = None,
 ) -> McuNode:
     """Build firmware ``firmware`` as node ``node_id`` with its parameter store file.
 
-    :raises ConfigError: unknown firmware.
+    ``options`` (a scenario node's extra keys) are passed to the firmware's constructor.
+
+    :raises ConfigError: unknown firmware, or an option it does not take.
     """
     try:
         module, cls_name = FIRMWARES[firmware]
@@ -60,7 +67,10 @@ def make_node(
         ) from None
     cls: type[McuNode] = getattr(importlib.import_module(module), cls_name)
     params = ParamStore(cls.table(), store)
-    return cls(node_id, params, period_s)
+    try:
+        return cls(node_id, params, period_s, **(options or {}))
+    except TypeError as exc:
+        raise ConfigError(f"firmware {firmware}: {exc}") from exc
 
 
 @dataclass
@@ -122,7 +132,7 @@ class NodeRunner:
         if lockstep and hasattr(node, "setpoint_watchdog"):
             # Lockstep: the gateway's wall-clock keep-alives would land at racy steps; the
             # setpoint watchdog is off, the plant-liveness watchdog is on.
-            node.setpoint_watchdog = False  # type: ignore[attr-defined]
+            node.setpoint_watchdog = False
 
     def stop(self, *_: object) -> None:
         """Ask the loop to end after the current tick."""
@@ -220,9 +230,10 @@ def main_node(
     plant_timeout_s: float,
     stats_path: Path | None,
     duration_s: float | None = None,
+    options: dict[str, Any] | None = None,
 ) -> int:
     """Entry point of ``hil mcu``: run until SIGTERM/SIGINT; returns the exit code."""
-    node = make_node(firmware, node_id, store=store, period_s=period_s)
+    node = make_node(firmware, node_id, store=store, period_s=period_s, options=options)
     if node.params.load_error:
         log.warning("node %d: %s", node_id, node.params.load_error)
     bus = open_bus(bus_conn)

@@ -189,7 +189,7 @@ class CanSide:
             parts: dict[int, bytes] = {}
             self.send("PARAM_REQ", node, op=2, index=index, seq=self._next_seq(node), value=0)
 
-            def is_answer(f: Frame, i: int = index) -> bool:
+            def is_answer(f: Frame, i: int = index, parts: dict[int, bytes] = parts) -> bool:
                 if f.node != node or f.name not in ("PARAM_NAME", "PARAM_RESP") or \
                         f["index"] != i:
                     return False

@@ -208,6 +208,8 @@ def _add_mcu(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="lockstep: wall seconds without plant frames before the failsafe")
     p.add_argument("--stats", type=Path, help="write real-time pacing statistics (JSON) here")
     p.add_argument("--duration", type=_positive(float), help="real time: stop after N s")
+    p.add_argument("--options", default="{}",
+                   help="firmware options as JSON (a scenario node's extra keys)")
     p.set_defaults(func=_cmd_mcu)
 
 
@@ -216,9 +218,15 @@ def _cmd_mcu(a: argparse.Namespace) -> int:
 
     if not 1 <= a.node <= 15:
         raise ConfigError(f"--node must be 1..15, got {a.node}")
+    try:
+        options = json.loads(a.options)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--options: not JSON: {exc}") from None
+    if not isinstance(options, dict):
+        raise ConfigError("--options must be a JSON object")
     return main_node(a.firmware, a.node, a.bus, lockstep=a.lockstep, period_s=1.0 / a.rate,
                      store=a.store, plant_timeout_s=a.plant_timeout, stats_path=a.stats,
-                     duration_s=a.duration)
+                     duration_s=a.duration, options=options)
 
 
 def _add_gateway(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

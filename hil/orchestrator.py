@@ -11,6 +11,7 @@ Real time: every process paces itself; the timeline runs on absolute monotonic d
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -24,19 +25,19 @@ from typing import Any
 
 import can
 
+from hil.analysis import RunContext, analyzer_for
 from hil.bus.connection import open_bus
 from hil.bus.loopback import HubProcess
 from hil.bus.relay import RelayProcess, free_port
 from hil.errors import ConfigError, HilError, PeerTimeoutError, ProcessError
 from hil.gcs import GroundStation
-from hil.analysis import RunContext, analyzer_for
 from hil.outputs import LoggedFrame, write_can_log, write_json
 from hil.plant_node import FREE_RUN, SimCommand, SimState
 from hil.procs import ProcessGroup
 from hil.protocol.codec import Codec
 from hil.scenario import RunSettings, Scenario, Step
 
-__all__ = ["BusLogger", "RunResult", "Rig", "run_scenario"]
+__all__ = ["BusLogger", "Rig", "RunResult", "run_scenario"]
 
 log = logging.getLogger(__name__)
 
@@ -195,8 +196,10 @@ class Rig:
                                    json.dumps(sc.plant_params), "--bus", bus, *rate, *mode,
                                    "--record", str(out / "plant.csv")], out / "plant.log")
         for n in sc.nodes:
+            stats = [] if self.lockstep else ["--stats", str(out / f"mcu{n.id}_pacing.json")]
+            opts = ["--options", json.dumps(dict(n.options))] if n.options else []
             self.procs.start(f"mcu{n.id}", ["mcu", "--firmware", n.firmware, "--node", str(n.id),
-                                            "--bus", bus, *rate, *mode, "--store",
+                                            "--bus", bus, *rate, *mode, *stats, *opts, "--store",
                                             str(out / f"eeprom_node{n.id}.json")],
                              out / f"mcu{n.id}.log")
         self.procs.start("gateway", ["gateway", "--bus", bus, "--mavlink", mav, *mode,
@@ -292,10 +295,8 @@ class Rig:
         codes: dict[str, int | None] = {}
         try:
             if self.ctl is not None:
-                try:
+                with contextlib.suppress(can.CanError, OSError):
                     self.sim(SimCommand.STOP)
-                except (can.CanError, OSError):
-                    pass
         finally:
             if self.gcs is not None:
                 self.gcs.close()
@@ -375,6 +376,13 @@ def run_scenario(
     metrics["run"]["frames_logged"] = len(frames)
     metrics["run"]["total_wall_s"] = time.monotonic() - wall0
     metrics["run"]["params_fetched"] = len(results.get("params", {}))
+    pacing = {}
+    for n in sc.nodes:  # real time: each MCU's tick lateness and overruns (written at exit)
+        f = out / f"mcu{n.id}_pacing.json"
+        if f.exists():
+            pacing[f"node{n.id}"] = json.loads(f.read_text())
+    if pacing:
+        metrics["run"]["mcu_pacing"] = pacing
     write_json(out / "metrics.json", metrics)
     return RunResult(out, bool(metrics["pass"]), metrics)
 

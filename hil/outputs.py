@@ -145,7 +145,7 @@ def evaluate(
         val = rms(diff)
         check("vs_reference_rms_counts", val, c["vs_reference_rms_counts"],
               val <= c["vs_reference_rms_counts"])
-    if "param_readback" in c and c["param_readback"]:
+    if c.get("param_readback"):
         check("param_readback", 1.0 if readback_ok else 0.0, 1.0, bool(readback_ok))
     if len(hil_steps) != len(ref_steps) or not hil_steps:
         checks["step_count"] = {"value": len(hil_steps), "limit": len(ref_steps),

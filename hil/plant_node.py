@@ -6,8 +6,8 @@ sample k, waits until every actuator frame the model needs has arrived *for samp
 on the echoed sequence number), applies them, integrates one period and moves on; at N it
 announces ``SIM_STATUS(paused, N)`` and repeats it every 100 ms while paused, so the nodes'
 watchdogs can tell a paused plant from a dead one (loggers keep only the first of identical
-repeats, which keeps the log deterministic). The same scenario twice gives the same frames in the same
-order.
+repeats, which keeps the log deterministic). The same scenario twice gives the same frames in
+the same order.
 
 Real time: after the start command the plant ticks on absolute monotonic deadlines, applying
 the latest actuator frames, integrating one period and sending the new sample each tick.
@@ -24,6 +24,7 @@ from types import FrameType
 from typing import IO
 
 import can
+from can.typechecking import CanFilter
 
 from hil.bus.connection import open_bus
 from hil.errors import BusTimeoutError
@@ -90,10 +91,11 @@ class PlantRunner:
         names = {name for name, _ in model.actuator_keys()} | set(model.barrier_frames())
         self._masks = {name: self.codec.seq_mask(name) for name in names}
         bases = {self.codec.frame_id(name, 0) for name in names}
-        bus.set_filters(
-            [{"can_id": b, "can_mask": 0x7F0, "extended": False} for b in sorted(bases)]
-            + [{"can_id": self._ctl_id, "can_mask": 0x7FF, "extended": False}]
-        )
+        filters: list[CanFilter] = [
+            {"can_id": b, "can_mask": 0x7F0, "extended": False} for b in sorted(bases)
+        ]
+        filters.append({"can_id": self._ctl_id, "can_mask": 0x7FF, "extended": False})
+        bus.set_filters(filters)
 
     def stop(self, *_: object) -> None:
         """End the run after the current step."""

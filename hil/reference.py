@@ -45,7 +45,8 @@ def motor_reference(
 
     ``schedule`` overrides the (step, setpoint) changes of the timeline — a real-time run
     passes the instants its setpoints actually reached the node, so the comparison is of the
-    loop, not of the wall-clock jitter of the ground station. Returns ``t`` (s), ``setpoint`` and ``speed`` (counts/tick, exact), ``duty`` (counts).
+    loop, not of the wall-clock jitter of the ground station. Returns ``t`` (s), ``setpoint``
+    and ``speed`` (counts/tick, exact), ``duty`` (counts).
     """
     plant = make_plant(sc.plant_model, sc.plant_params)
     if not isinstance(plant, OS4MotorPlant):
@@ -91,7 +92,7 @@ def motor_reference(
         # unrounded duty: drive the plant with the exact voltage
         _apply_voltage(plant, u / plant.p.pwm_max * vmax)
         plant.advance(dt)
-    return {"t": t, "setpoint": out_sp, "speed": out_y, "duty": out_u}
+    return {"t": t.astype(np.float64), "setpoint": out_sp, "speed": out_y, "duty": out_u}
 
 
 def _apply_voltage(plant: OS4MotorPlant, volts: float) -> None:

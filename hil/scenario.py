@@ -57,7 +57,7 @@ def _construct_map(loader: _Loader, node: yaml.MappingNode) -> _Map:
     return m
 
 
-_Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_map)  # type: ignore[arg-type]
+_Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_map)
 
 # timeline action → allowed argument keys
 ACTIONS: dict[str, frozenset[str]] = {
@@ -174,7 +174,7 @@ def load_scenario(ref: str | Path) -> Scenario:
     path = _locate(ref)
     ctx = _Ctx(path)
     try:
-        doc = yaml.load(path.read_text(), Loader=_Loader)  # noqa: S506 - SafeLoader subclass
+        doc = yaml.load(path.read_text(), Loader=_Loader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = mark.line + 1 if mark else 0

@@ -142,3 +142,41 @@ def test_cycle_budget_reports_load_and_overruns() -> None:
     feed(fast, C.encode("MOTOR_SPEED", 1, seq=0, counts=0, flags=0))
     fast.tick()  # type: ignore[attr-defined]
     assert fast.overruns == 1 and fast.cpu_load > 100  # type: ignore[attr-defined]
+
+
+def test_toolchain_realization_by_name_runs_the_same_bits() -> None:
+    """The firmware binding: a scenario can name any toolchain realization; the toolchain's
+    FixedPID configured as the built-in Q5.10 PID gives the same duty every tick."""
+    import random
+
+    spec = {"realization": "pid", "kp": 10240, "ki": 148, "kd": 600, "frac": 10,
+            "out_min": 0, "out_max": 1023, "i_limit": 1023, "d_shift": 2}
+    a = make_node("motor_module", 1)
+    a.params.set("KD", 600)  # type: ignore[attr-defined]
+    a.on_param_changed(a.params.table[a.params.index("KD")])  # type: ignore[attr-defined]
+    b = make_node("motor_module", 1, options={"controller": spec})
+    assert type(b.law).__name__ == "FixedPID"  # type: ignore[attr-defined]
+    rng = random.Random(7)
+    for n in (a, b):
+        arm(n)
+    sp = 0
+    for k in range(3000):
+        if k % 300 == 0:
+            sp = rng.randint(0, 120)
+        y = rng.randint(0, 130)
+        duties = []
+        for n in (a, b):
+            feed(n, C.encode("MOTOR_SETPOINT", 1, setpoint=sp, seq=k & 0xFF, ack_req=0),
+                 C.encode("MOTOR_SPEED", 1, seq=k, counts=y, flags=0))
+            n.tick()  # type: ignore[attr-defined]
+            duties.append([f["duty"] for f in sent(n) if f.name == "MOTOR_PWM"])
+        assert duties[0] == duties[1], k
+
+
+def test_unknown_firmware_option_is_refused() -> None:
+    import pytest
+
+    from hil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="motor_module"):
+        make_node("motor_module", 1, options={"warp": 9})

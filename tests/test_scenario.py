@@ -53,7 +53,8 @@ def test_good(tmp_path: Path) -> None:
         ("    motor_test: {node: 1, percent: 50}", "    fly: true", ":9: timeline[0]"),
         ("name: t", "name: t\nrate: 5", ":2: rate"),
         ("  - t: 0.1", "  - t: 9.0", ":9: timeline[0].t"),
-        ("{node: 1, percent: 50}", "{node: 1, percent: 5, speed: 2}", ":10: timeline[0].motor_test"),
+        ("{node: 1, percent: 50}", "{node: 1, percent: 5, speed: 2}",
+         ":10: timeline[0].motor_test"),
     ],
 )
 def test_errors_name_line_and_field(tmp_path: Path, old: str, new: str, where: str) -> None:

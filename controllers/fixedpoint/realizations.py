@@ -311,7 +311,8 @@ def _finish(
         u = np.asarray(opts.u_sim, dtype=float).reshape(-1, n_in)
         _, regs = graph.simulate_float(u)
         bounds = np.max(np.abs(regs), axis=0)
-    fixed = {graph.outputs[0]: opts.out_format} if opts.out_format is not None else None
+    # every output of a MIMO realization gets out_format (not only the first)
+    fixed = {o: opts.out_format for o in graph.outputs} if opts.out_format is not None else None
     prog, headroom = quantize_graph(
         graph,
         in_formats,

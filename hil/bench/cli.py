@@ -25,7 +25,7 @@ __all__ = ["HOOKS", "add_subparser", "main"]
 
 #: Benches provided by other parts of hilgate: name → (module, help).
 HOOKS: tuple[tuple[str, str, str], ...] = (
-    ("mavlink", "gateway.bench", "TIMESYNC round trip to the gateway, message rate to loss"),
+    ("mavlink", "hil.bench.mavbench", "TIMESYNC round trip to the gateway, message rate to loss"),
     ("loop", "hil.loop_bench", "sensor → actuator latency through plant, bus and MCU"),
 )
 

@@ -14,7 +14,7 @@ from hil.bus.loopback import HubProcess
 from hil.bus.relay import LOOPBACK, RelayProcess, wait_for_port
 from hil.errors import ConfigError
 
-__all__ = ["ChildRelay", "Server", "start_server"]
+__all__ = ["ChildRelay", "Server", "resolve_bus", "start_server"]
 
 
 class Server(Protocol):
@@ -95,3 +95,26 @@ def start_server(conn: str) -> Server:
         child.conn = conn
         return child
     raise ConfigError(f"--start: nothing to start for a {spec.interface} bus")
+
+
+def resolve_bus(bus: str, *, start: bool = False) -> tuple[str, Server | None]:
+    """The connection string a bench uses, and the server it started for it (or None).
+
+    ``hub`` starts a fresh hilbus hub, ``relay`` a python-can-remote relay on a free loopback
+    port (as ``hil run --bus hub|relay`` does); any other string is a connection string,
+    whose server is started only with ``start`` (see :func:`start_server`).
+
+    :raises ConfigError: malformed connection string, or nothing to start for it.
+    :raises BusError: the server could not be started.
+    """
+    if bus == "hub":
+        hub = HubProcess().start()
+        return hub.conn, hub
+    if bus == "relay":
+        relay = RelayProcess().start()
+        return relay.conn, relay
+    parse_connection(bus)  # a malformed string is a ConfigError now, not in a child
+    if start:
+        server = start_server(bus)
+        return server.conn, server
+    return bus, None

@@ -7,8 +7,8 @@ frames drive it, which sensor frames it produces each sample. The plant process
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
 import importlib
+from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar

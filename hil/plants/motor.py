@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from hil.errors import ConfigError
 from hil.plants.base import PlantModel, SensorFrame
@@ -109,7 +110,7 @@ class OS4MotorPlant(PlantModel):
         self,
         node: int = 1,
         substeps: int = 4,
-        params: MotorParams | dict[str, float] | None = None,
+        params: MotorParams | dict[str, Any] | None = None,
         omega0: float = 0.0,
     ) -> None:
         if isinstance(params, dict):

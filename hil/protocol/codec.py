@@ -156,7 +156,8 @@ class Codec:
             return BadFrame(BadReason.UNKNOWN_ID, aid, data)
         if len(data) != msg.length:
             return BadFrame(
-                BadReason.BAD_DLC, aid, data, f"{msg.name} needs {msg.length} bytes, got {len(data)}"
+                BadReason.BAD_DLC, aid, data,
+                f"{msg.name} needs {msg.length} bytes, got {len(data)}",
             )
         try:
             signals = msg.decode(data, decode_choices=False, scaling=False)
