@@ -64,11 +64,11 @@ from hil.plants.cmg import RPM, CMGParams
 from hil.protocol.codec import Frame
 
 __all__ = [
+    "REF1_MAX_RAD",
+    "REF2_MAX_RAD",
     "CMGCommand",
     "CMGController",
     "CMGMode",
-    "REF1_MAX_RAD",
-    "REF2_MAX_RAD",
     "build_fixed_controller",
     "hinf_design",
     "rpm_from_counts",

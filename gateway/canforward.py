@@ -132,7 +132,7 @@ class CanForwarder:
 
     def take(self, limit: int) -> list[ForwardedFrame]:
         """Up to ``limit`` queued frames, oldest first."""
-        out = []
+        out: list[ForwardedFrame] = []
         q = self.queue
         while q and len(out) < limit:
             out.append(q.popleft())

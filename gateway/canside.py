@@ -39,7 +39,9 @@ class ParamEntry:
     @property
     def value(self) -> float:
         """Real value (raw · 2^-frac_bits)."""
-        return self.raw / (1 << self.frac_bits) if self.frac_bits >= 0 else float(self.raw)
+        if self.frac_bits >= 0:
+            return self.raw / (1 << self.frac_bits)
+        return float(self.raw * (1 << -self.frac_bits))
 
 
 @dataclass
@@ -54,6 +56,7 @@ class NodeInfo:
     overruns: int = 0
     malformed: int = 0
     last_seen: float = 0.0
+    last_status: float | None = None  # monotonic s of the last NODE_STATUS (None: never)
     params: list[ParamEntry] = field(default_factory=list)
     params_loaded: bool = False
     setpoint: int = 0
@@ -94,6 +97,8 @@ class CanSide:
         self._pending: deque[Frame] = deque()
         self._new_nodes: deque[int] = deque()
         self.listeners: list[Callable[[Frame], None]] = []
+        self.raw_listeners: list[Callable[[can.Message], None]] = []
+        self.vanished: list[int] = []
 
     def _next_seq(self, node: int) -> int:
         """Per-node request sequence numbers: a node's traffic never depends on another's."""
@@ -111,6 +116,8 @@ class CanSide:
         if msg is None:
             return None
         self.frames_rx += 1
+        for raw in self.raw_listeners:
+            raw(msg)
         f = self.codec.decode(msg)
         if isinstance(f, BadFrame):
             self.malformed += 1
@@ -132,18 +139,32 @@ class CanSide:
             assert info is not None
             state, fault = NodeState(f["state"]), Fault(f["fault"])
             if fault & ~info.fault:
-                names = ", ".join(x.name.lower().replace("_", " ") for x in Fault
+                names = ", ".join(str(x.name).lower().replace("_", " ") for x in Fault
                                   if x and fault & x and not info.fault & x)
                 self.on_event(2, f"node {f.node} FAULT: {names}")
             info.state, info.fault = state, fault
             info.cpu_load, info.rx_overflow = f["cpu_load"], f["rx_overflow"]
             info.overruns, info.malformed = f["overruns"], f["malformed"]
-            info.last_seen = time.monotonic()
+            info.last_seen = info.last_status = time.monotonic()
         elif info is None:
             return
         elif f.name == "MOTOR_TLM":
             info.setpoint, info.speed, info.duty = f["setpoint"], f["speed"], f["duty"]
             info.last_seen = time.monotonic()
+
+    def expire_nodes(self, now: float, timeout_s: float) -> list[int]:
+        """Forget nodes whose NODE_STATUS heartbeat stopped ``timeout_s`` ago (monotonic s).
+
+        Only nodes that have sent NODE_STATUS at least once can vanish; a vanished node that
+        speaks again is found anew (and its parameters reloaded). Returns the IDs removed.
+        """
+        gone = [nid for nid, info in self.nodes.items()
+                if info.last_status is not None and now - info.last_status > timeout_s]
+        for nid in gone:
+            del self.nodes[nid]
+            self.vanished.append(nid)
+            self.on_event(3, f"node {nid} lost (no NODE_STATUS for {timeout_s:g} s)")
+        return gone
 
     def probe(self) -> None:
         """Ask every node ID not yet known for parameter 0: nodes answer, and are found even

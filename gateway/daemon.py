@@ -5,37 +5,57 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
+from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
 from gateway.canside import CanSide
 from gateway.mavside import MavlinkService
+from gateway.signing import SigningConfig, key_from_passphrase, load_key
 from hil.bus.connection import open_bus
+from hil.errors import ConfigError
 
-__all__ = ["Gateway", "main_gateway"]
+__all__ = ["Gateway", "main_gateway", "signing_config"]
 
 log = logging.getLogger(__name__)
 
 
 class Gateway:
-    """The CAN side and the MAVLink side in one single-threaded loop."""
+    """The CAN side and the MAVLink side in one single-threaded loop.
+
+    :param bus_conn: the bus connection string.
+    :param mavlink_conn: one pymavlink endpoint or several (UDP in/out, TCP server, serial).
+    :param lockstep: no wall-clock-timed CAN traffic (no setpoint keep-alives, no node
+        vanishing on a wall-clock timeout).
+    :param signing: MAVLink 2 signing of the links ``signed_links`` (indexes; default all).
+    :param node_timeout_s: a node silent (no NODE_STATUS) this long vanishes (real time only).
+    :param system: the MAVLink system ID the gateway presents (two gateways need two).
+    """
 
     def __init__(
         self,
         bus_conn: str,
-        mavlink_conn: str,
+        mavlink_conn: str | Sequence[str],
         *,
         lockstep: bool = False,
         tlog: Path | None = None,
         expect_nodes: int = 0,
         telemetry_hz: float = 10.0,
+        signing: SigningConfig | None = None,
+        signed_links: Sequence[int] | None = None,
+        node_timeout_s: float = 3.0,
+        system: int = 1,
     ) -> None:
         self.can = CanSide(open_bus(bus_conn))
         try:
-            self.mav = MavlinkService(mavlink_conn, self.can, keepalive=not lockstep, tlog=tlog,
-                                      expect_nodes=expect_nodes, telemetry_hz=telemetry_hz)
+            self.mav = MavlinkService(
+                mavlink_conn, self.can, keepalive=not lockstep, tlog=tlog,
+                expect_nodes=expect_nodes, telemetry_hz=telemetry_hz, signing=signing,
+                signed_links=signed_links, node_timeout_s=None if lockstep else node_timeout_s,
+                system=system)
         except BaseException:
             self.can.bus.shutdown()
             raise
@@ -60,6 +80,22 @@ class Gateway:
         self.can.bus.shutdown()
 
 
+def signing_config(key_file: Path | None = None, passphrase: str | None = None,
+                   allow_unsigned: Sequence[int] | None = None) -> SigningConfig | None:
+    """The signing configuration from a key file or a passphrase (None if neither).
+
+    :raises ConfigError: both given, or a bad key file.
+    """
+    if key_file is not None and passphrase is not None:
+        raise ConfigError("give a signing key file or a passphrase, not both")
+    if key_file is None and passphrase is None:
+        return None
+    key = load_key(key_file) if key_file is not None else key_from_passphrase(passphrase or "")
+    if allow_unsigned is None:
+        return SigningConfig(key)
+    return SigningConfig(key, allow_unsigned=frozenset(allow_unsigned))
+
+
 def main_gateway(
     bus_conn: str,
     mavlink_conn: str,
@@ -67,18 +103,36 @@ def main_gateway(
     lockstep: bool = False,
     tlog: Path | None = None,
     expect_nodes: int = 0,
+    extra_mavlink: Sequence[str] = (),
+    signing_key: Path | None = None,
+    signing_passphrase: str | None = None,
+    signed_links: Sequence[int] | None = None,
+    allow_unsigned: Sequence[int] | None = None,
+    stats: Path | None = None,
 ) -> int:
-    """Entry point of ``hil gateway``; returns the exit code."""
-    gw = Gateway(bus_conn, mavlink_conn, lockstep=lockstep, tlog=tlog, expect_nodes=expect_nodes)
+    """Entry point of ``hil gateway``; returns the exit code.
+
+    :param extra_mavlink: more endpoints besides ``mavlink_conn`` (link indexes 1, 2...).
+    :param signing_key: a 32-byte (or 64 hex digit) key file; or ``signing_passphrase``.
+    :param signed_links: link indexes that are signed (default: all, when a key is given).
+    :param allow_unsigned: message IDs accepted unsigned on signed links (default RADIO_STATUS).
+    :param stats: write the link and forwarding statistics here (JSON) at exit.
+    """
+    sign = signing_config(signing_key, signing_passphrase, allow_unsigned)
+    gw = Gateway(bus_conn, [mavlink_conn, *extra_mavlink], lockstep=lockstep, tlog=tlog,
+                 expect_nodes=expect_nodes, signing=sign, signed_links=signed_links)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         gw.stop()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    print(f"gateway: CAN {bus_conn} <-> MAVLink {mavlink_conn}", flush=True)
+    ends = " + ".join([mavlink_conn, *extra_mavlink])
+    print(f"gateway: CAN {bus_conn} <-> MAVLink {ends}{' (signed)' if sign else ''}", flush=True)
     try:
         gw.run()
     finally:
+        if stats is not None:
+            stats.write_text(json.dumps(gw.mav.stats(), indent=2))
         gw.close()
     return 0

@@ -185,11 +185,13 @@ class Router:
         return link
 
     # --- sending our own messages --------------------------------------------------------
-    def send(self, msg: Any) -> None:
-        """Send one of our messages: to the links that reach its target (all if unknown)."""
+    def send(self, msg: Any, to: tuple[int, int] | None = None) -> None:
+        """Send one of our messages: to the links that reach its target — ``to`` (system,
+        component), else the message's own target fields — or to all when unknown."""
         first: bytes | None = None
-        for i in self._targets(getattr(msg, "target_system", 0),
-                               getattr(msg, "target_component", 0), exclude=-1):
+        if to is None:
+            to = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
+        for i in self._targets(to[0], to[1], exclude=-1):
             buf = self.links[i].send(msg)
             if first is None:
                 first = buf

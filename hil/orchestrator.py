@@ -73,7 +73,9 @@ class BusLogger:
         self.step = 0
         self._t0 = time.monotonic_ns()
         self._stop = threading.Event()
-        self._speed_base = Codec().frame_id("MOTOR_SPEED", 0)
+        # frames whose 16-bit seq is the plant step (the lockstep clock of each plant family)
+        self._seq_bases = {Codec().frame_id(n, 0) for n in ("MOTOR_SPEED", "CMG_SAMPLE")
+                           if n in {m.name for m in Codec().db.messages}}
         self._status_id = Codec().frame_id("SIM_STATUS", 0)
         self._node_status_base = Codec().frame_id("NODE_STATUS", 0)
         self.node_status: dict[int, tuple[int, int]] = {}
@@ -99,7 +101,7 @@ class BusLogger:
             aid = msg.arbitration_id
             with self._cond:
                 status = None
-                if aid & ~0xF == self._speed_base and len(msg.data) >= 2:
+                if aid & ~0xF in self._seq_bases and len(msg.data) >= 2:
                     seq = msg.data[0] | msg.data[1] << 8
                     delta = (seq - self.step) & 0xFFFF  # unwrap the 16-bit sequence number
                     self.step += delta if delta < 0x8000 else delta - 0x10000
@@ -186,7 +188,7 @@ class Rig:
             mav = f"udpin:127.0.0.1:{free_port(kind=2)}"
         self.gateway_conn = mav
         mode = ["--lockstep"] if self.lockstep else []
-        rate = ["--rate", f"{sc.rate_hz:g}"]
+        rate = ["--rate", repr(sc.rate_hz)]
         self.logger = BusLogger(open_bus(bus), sc.period_s, self.lockstep)
         self.logger.start()
         self.ctl = open_bus(bus)
@@ -274,6 +276,13 @@ class Rig:
                                                       "result": r})
             if r != 0:
                 raise HilError(f"{where}: the vehicle refused (MAV_RESULT {r})")
+        elif a == "command":
+            r = gcs.command(int(args["command"]), *[float(x) for x in args.get("params", [])])
+            expect = int(args.get("expect", 0))
+            results.setdefault("commands", []).append({"t": step.t, "command": args,
+                                                      "result": r})
+            if r != expect:
+                raise HilError(f"{where}: MAV_RESULT {r}, expected {expect}")
         elif a == "kill":
             self.procs.by_role(str(args["process"])).kill(signal.SIGKILL)
             results.setdefault("killed", []).append(args["process"])

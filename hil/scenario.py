@@ -67,6 +67,8 @@ ACTIONS: dict[str, frozenset[str]] = {
     "motor_test": frozenset({"node", "percent", "timeout_s"}),
     "kill": frozenset({"process"}),  # fault injection: kill a process by role
     "expect_fault": frozenset({"node", "within_s"}),
+    # any COMMAND_LONG: {command: 31010, params: [0, 1], expect: 0 (MAV_RESULT, default 0)}
+    "command": frozenset({"command", "params", "expect"}),
 }
 
 
@@ -239,6 +241,10 @@ def load_scenario(ref: str | Path) -> Scenario:
             if not isinstance(pct, int | float) or not 0 <= pct <= 100:
                 raise ctx.err(args.lines.get("percent", s.line), f"{where}.motor_test.percent",
                               f"must be a number 0..100, got {pct!r}")
+        if act == "command" and (not isinstance(args.get("command"), int) or not isinstance(
+                args.get("params", []), list) or len(args.get("params", [])) > 7):
+            raise ctx.err(s.lines[act], f"{where}.command",
+                          "needs command: <MAV_CMD number> and params: [up to 7 numbers]")
         if act == "param_set" and not isinstance(args, Mapping):
             raise ctx.err(s.lines[act], f"{where}.param_set", "must map NAME: value")
         if steps and t < steps[-1].t:

@@ -24,6 +24,11 @@ No silent loss:
   frames, and **counts every one**: the receiver sees gaps in the sequence numbers, and the hub
   sends a ``SYNC`` after tail drops. The count is :attr:`LoopbackBus.dropped` (frames).
 
+Filters (``set_filters``) are applied in the hub as well as in the bus: a receiver is not
+sent — and not woken up for — frames it would drop (every wake-up of a process costs tens of µs
+on a VM). Frames the hub sent before it learnt a new filter are dropped by the bus itself, so
+the result is the same as python-can's software filtering.
+
 Only Unix sockets are used; nothing listens on a network address.
 
 Timestamps of received messages are ``time.monotonic_ns() / 1e9`` (s, the system-wide monotonic
@@ -94,6 +99,11 @@ _T_HELLO = 2
 _T_WELCOME = 3
 _T_BYE = 4
 _T_SYNC = 5
+_T_FILTER = 6
+# FILTER: _CTRL(type, client id, number of filters) + that many (can_id, can_mask, ext) where
+# ext is 0 (match both), 1 (standard only) or 2 (extended only).
+_FILTER = struct.Struct("<IIB")
+_MAX_FILTERS = 64
 
 _F_EXTENDED = 0x01
 _F_REMOTE = 0x02
@@ -164,6 +174,15 @@ class _Client:
     dropped: int = 0
     sync_due: bool = False
     watching: bool = False
+    filters: tuple[tuple[int, int, int], ...] | None = None
+
+    def accepts(self, arb: int, flags: int) -> bool:
+        """True when the client's filters (if any) let a frame with ``arb``/``flags`` in."""
+        if self.filters is None:
+            return True
+        ext = 2 if flags & _F_EXTENDED else 1
+        return any(arb & mask == can_id & mask and (want == 0 or want == ext)
+                   for can_id, mask, want in self.filters)
 
 
 class Hub:
@@ -260,6 +279,20 @@ class Hub:
                 self._hello(data[_CTRL.size :].decode("utf-8", "replace"), bool(flags & _HELLO_OWN))
             elif kind == _T_BYE and len(data) >= _CTRL.size:
                 self._remove(_CTRL.unpack_from(data)[1], unlink=False)
+            elif kind == _T_FILTER and len(data) >= _CTRL.size:
+                self._set_filters(data)
+
+    def _set_filters(self, data: bytes) -> None:
+        _, cid, count = _CTRL.unpack_from(data)
+        client = self._clients.get(cid)
+        if client is None or len(data) < _CTRL.size + count * _FILTER.size:
+            return
+        if count == 0 or count > _MAX_FILTERS:
+            client.filters = None  # no filter, or too many to be worth it: everything
+            return
+        client.filters = tuple(
+            _FILTER.unpack_from(data, _CTRL.size + i * _FILTER.size) for i in range(count)
+        )
 
     def _hello(self, path: str, own: bool) -> None:
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -283,10 +316,12 @@ class Hub:
         self.frames += 1
         buf = bytearray(data)
         _SEQ.pack_into(buf, _SEQ_OFFSET, self.seq)
-        sender = _FRAME.unpack_from(buf)[6]
+        _, flags, _, arb, _, sender, _, _ = _FRAME.unpack_from(buf)
         out = bytes(buf)
         for client in list(self._clients.values()):
             if client.cid == sender and not client.own:
+                continue
+            if not client.accepts(arb, flags):
                 continue
             if len(client.pending) >= self.queue_frames:
                 client.dropped += 1
@@ -483,6 +518,34 @@ class LoopbackBus(can.BusABC):
     def client_id(self) -> int:
         """The id the hub gave this bus."""
         return self._id
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """Tell the hub to forward only frames matching ``filters`` (None: every frame).
+
+        The bus keeps filtering in software too (python-can's ``recv``), which covers frames
+        the hub sent before it got this message.
+        """
+        if self._closed:
+            return
+        items = list(filters or ())
+        if len(items) > _MAX_FILTERS:
+            items = []  # the hub forwards everything; software filtering does the rest
+        body = b"".join(
+            _FILTER.pack(
+                int(f["can_id"]) & 0xFFFFFFFF, int(f["can_mask"]) & 0xFFFFFFFF,
+                0 if "extended" not in f else (2 if f.get("extended") else 1),
+            )
+            for f in items
+        )
+        try:
+            with self._tx_lock:
+                self._tx.setblocking(True)
+                try:
+                    self._tx.send(_CTRL.pack(_T_FILTER, self._id, len(items)) + body)
+                finally:
+                    self._tx.setblocking(False)
+        except OSError as exc:
+            raise can.CanOperationError(f"hilbus: cannot send filters to the hub: {exc}") from exc
 
     def fileno(self) -> int:
         """The receiving socket's descriptor (for :class:`can.Notifier` / asyncio)."""

@@ -106,8 +106,8 @@ class CMGBusPlant(PlantModel):
         try:
             p = CMGParams(**dict(params or {}))
             fr = None if friction is None else CMGFriction(
-                viscous=tuple(friction.get("viscous", (0.0,) * 4)),  # type: ignore[arg-type]
-                coulomb=tuple(friction.get("coulomb", (0.0,) * 4)),  # type: ignore[arg-type]
+                viscous=tuple(friction.get("viscous", (0.0,) * 4)),
+                coulomb=tuple(friction.get("coulomb", (0.0,) * 4)),
                 coulomb_velocity=float(friction.get("coulomb_velocity", 0.05)),
             )
         except TypeError as exc:

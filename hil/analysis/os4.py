@@ -1,0 +1,210 @@
+"""Analysis of the OS4 bench runs: angle recovery, rotor speeds, IMU estimate vs truth.
+
+Per axis, from the release of the joint (``hold_s``): settling time into ``settle_band_rad``
+around the setpoint (0), overshoot (largest excursion past 0, % of the initial angle), RMS angle
+over the recovery; control effort as the RMS of the rotor speeds' deviation from their mean
+(rad/s of propeller speed); the IMU node's IMU_EULER estimates (from the CAN log) against the
+true angles at the instant they describe (sample step − the serial delay) and at the instant
+they arrive. Writes ``timeseries.csv``, ``report.png``; :func:`comparison_table` makes the
+PID-vs-LQ table from several runs' metrics.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.analysis import RunContext
+from hil.metrics import rms
+from hil.outputs import write_timeseries_csv
+from hil.protocol.codec import BadFrame, Codec
+
+__all__ = ["CHECKS", "analyze", "comparison_table", "recovery_metrics"]
+
+CHECKS = {
+    "settle_rp_s": "largest roll/pitch settling time after release, s",
+    "settle_yaw_s": "yaw settling time after release, s",
+    "settle_band_rad": "settling band around the setpoint, rad",
+    "overshoot_rp_pct": "largest roll/pitch overshoot, % of the initial angle",
+    "imu_rms_rad": "largest RMS of the IMU estimate minus truth (at the sample instant), rad",
+    "final_abs_rad": "largest |angle| over the last 0.5 s, rad",
+    "imu_timeout_fault": "1: the attitude node must report an IMU timeout (fault) and cut thrust",
+}
+AXES = ("phi", "theta", "psi")
+LABELS = {"phi": "roll", "theta": "pitch", "psi": "yaw"}
+Q13 = 1.0 / 8192.0
+
+
+def _read_truth(path: Path) -> dict[str, np.ndarray]:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+
+def recovery_metrics(t: np.ndarray, y: np.ndarray, *, t0: float, band: float,
+                     initial: float) -> dict[str, float | None]:
+    """Settling (s after t0, None if never), overshoot (% of |initial|), RMS, for a recovery
+    of ``y`` from ``initial`` to 0 starting at ``t0``."""
+    m = t >= t0 - 1e-9
+    tt, yy = t[m] - t0, y[m]
+    outside = np.flatnonzero(np.abs(yy) > band)
+    settle: float | None
+    if outside.size == 0:
+        settle = 0.0
+    elif outside[-1] + 1 < yy.size:
+        settle = float(tt[outside[-1] + 1])
+    else:
+        settle = None
+    sign = 1.0 if initial >= 0 else -1.0
+    over = max(0.0, float(np.max(-sign * yy))) if yy.size else 0.0
+    return {"settling_s": settle, "overshoot_pct": 100.0 * over / abs(initial) if initial else 0.0,
+            "rms_rad": rms(yy)}
+
+
+def analyze(ctx: RunContext) -> dict[str, Any]:
+    """Metrics, checks, time series and the report PNG of one OS4 run."""
+    sc, out = ctx.scenario, ctx.out
+    truth = _read_truth(out / "plant.csv")
+    pp = dict(sc.plant_params)
+    hold = float(pp.get("hold_s", 0.5))
+    init = [float(a) for a in pp.get("initial_angles", (0.0, 0.0, 0.0))]
+    band = float(sc.checks.get("settle_band_rad", 0.05))
+    codec = Codec()
+    est: dict[int, tuple[float, float, float, int]] = {}
+    faults: list[dict[str, int]] = []
+    for lf in ctx.frames:
+        f = codec.decode(lf.message)
+        if isinstance(f, BadFrame):
+            continue
+        if f.name == "IMU_EULER":
+            k = lf.step + ((f["seq"] - lf.step) & 0xFF)  # the logger's step lags by one
+            est[k] = (f["roll"] * Q13, f["pitch"] * Q13, f["yaw"] * Q13, f["flags"])
+        elif f.name == "NODE_STATUS" and f["state"] == 3:
+            faults.append({"node": f.node, "fault": f["fault"], "step": lf.step})
+    metrics: dict[str, Any] = {"axes": {}, "checks": {}}
+    if not truth:
+        metrics["pass"] = False
+        metrics["error"] = "no plant record"
+        return metrics
+    t = truth["t"]
+    steps = truth["step"].astype(int)
+    idx = {int(s): i for i, s in enumerate(steps)}
+    delay = int(pp.get("imu_div", 2)) * 3  # the IMU's serial delay, raw samples → steps
+    for ax, a0 in zip(AXES, init, strict=True):
+        metrics["axes"][LABELS[ax]] = recovery_metrics(t, truth[ax], t0=hold, band=band,
+                                                       initial=a0 if a0 else 1.0)
+    omegas = np.vstack([truth[f"Omega{i}"] for i in range(1, 5)])
+    after = t >= hold
+    dev = omegas[:, after] - omegas[:, after].mean(axis=0)
+    metrics["effort_rms_rad_s"] = rms(dev.ravel())
+    metrics["effort_U_rms"] = {k: rms(truth[k][after]) for k in ("U2", "U3", "U4")}
+    err_sample: list[list[float]] = [[], [], []]
+    err_arrival: list[list[float]] = [[], [], []]
+    est_t, est_v = [], []
+    for k, (r, p, y, flags) in sorted(est.items()):
+        if not flags & 4 or k - delay not in idx or k not in idx:
+            continue
+        est_t.append(k * sc.period_s)
+        est_v.append((r, p, y))
+        for i, ax in enumerate(AXES):
+            d_s = (r, p, y)[i] - truth[ax][idx[k - delay]]
+            d_a = (r, p, y)[i] - truth[ax][idx[k]]
+            if i == 2:
+                d_s = (d_s + math.pi) % (2 * math.pi) - math.pi
+                d_a = (d_a + math.pi) % (2 * math.pi) - math.pi
+            err_sample[i].append(d_s)
+            err_arrival[i].append(d_a)
+    metrics["imu"] = {
+        "outputs": len(est_t),
+        "rms_rad_at_sample": {LABELS[a]: rms(err_sample[i]) for i, a in enumerate(AXES)},
+        "rms_rad_at_arrival": {LABELS[a]: rms(err_arrival[i]) for i, a in enumerate(AXES)},
+        "delay_steps": delay,
+    }
+    last = t >= t[-1] - 0.5
+    final = max(float(np.max(np.abs(truth[a][last]))) for a in AXES)
+    metrics["final_abs_rad"] = final
+    metrics["faults"] = faults
+
+    def check(name: str, value: float | None, ok: bool) -> None:
+        metrics["checks"][name] = {"value": value, "limit": sc.checks[name], "pass": bool(ok)}
+
+    ax_m = metrics["axes"]
+    for name in sc.checks:
+        lim = sc.checks[name]
+        if name == "settle_rp_s":
+            vals = [ax_m[a]["settling_s"] for a in ("roll", "pitch")]
+            v = None if None in vals else max(vals)
+            check(name, v, v is not None and v <= lim)
+        elif name == "settle_yaw_s":
+            v = ax_m["yaw"]["settling_s"]
+            check(name, v, v is not None and v <= lim)
+        elif name == "settle_band_rad":
+            check(name, band, True)
+        elif name == "overshoot_rp_pct":
+            v = max(ax_m[a]["overshoot_pct"] for a in ("roll", "pitch"))
+            check(name, v, v <= lim)
+        elif name == "imu_rms_rad":
+            v = max(metrics["imu"]["rms_rad_at_sample"].values())
+            check(name, v, bool(est_t) and v <= lim)
+        elif name == "final_abs_rad":
+            check(name, final, final <= lim)
+        elif name == "imu_timeout_fault":
+            f6 = [f for f in faults if f["fault"] & 1]
+            cut = bool(f6) and float(np.max(omegas[:, -1])) < 20.0
+            check(name, float(bool(f6)), cut == bool(lim))
+    metrics["pass"] = all(c["pass"] for c in metrics["checks"].values())
+    ts = {"step": steps, "t": t, **{k: truth[k] for k in truth if k not in ("step", "t")}}
+    write_timeseries_csv(out / "timeseries.csv", ts)
+    _plot(out / "report.png", sc.name, t, truth, np.array(est_t), np.array(est_v), hold)
+    return metrics
+
+
+def _plot(path: Path, title: str, t: np.ndarray, truth: Mapping[str, np.ndarray],
+          et: np.ndarray, ev: np.ndarray, hold: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    for i, ax in enumerate(AXES):
+        axs[0].plot(t, truth[ax], label=f"{LABELS[ax]} (truth)", color=f"C{i}")
+        if et.size:
+            axs[0].plot(et, ev[:, i], ".", ms=2, color=f"C{i}", label=f"{LABELS[ax]} (IMU)")
+    axs[0].axvline(hold, color="k", lw=0.5, ls=":")
+    axs[0].set_ylabel("angle, rad")
+    axs[0].legend(ncol=3, fontsize=7)
+    axs[0].set_title(title)
+    for i in range(1, 5):
+        axs[1].plot(t, truth[f"Omega{i}"], label=f"Ω{i}")
+    axs[1].set_ylabel("propeller speed, rad/s")
+    axs[1].legend(ncol=4, fontsize=7)
+    if et.size:
+        for i, ax in enumerate(AXES):
+            tr = np.interp(et, t, truth[ax])
+            axs[2].plot(et, ev[:, i] - tr, label=LABELS[ax])
+    axs[2].set_ylabel("IMU − truth, rad")
+    axs[2].set_xlabel("t, s")
+    axs[2].legend(ncol=3, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def comparison_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
+    """A Markdown table (settling, overshoot, RMS per axis; effort) of several runs' metrics."""
+    head = ("| run | axis | settling s | overshoot % | RMS rad | effort rms rad/s |\n"
+            "|---|---|---|---|---|---|")
+    lines = [head]
+    for name, m in runs:
+        for axis in ("roll", "pitch", "yaw"):
+            a = m["axes"][axis]
+            s = "never" if a["settling_s"] is None else f"{a['settling_s']:.2f}"
+            lines.append(f"| {name} | {axis} | {s} | {a['overshoot_pct']:.1f} | "
+                         f"{a['rms_rad']:.3f} | {m['effort_rms_rad_s']:.1f} |")
+    return "\n".join(lines)

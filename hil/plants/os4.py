@@ -1,0 +1,335 @@
+"""The OS4 quadrotor test-bench: attitude on a 3-DOF joint, four propulsion groups, an IMU.
+
+Rotational dynamics, eq. (9) of Bouabdallah, Noth & Siegwart (IROS 2004), in ZYX Euler angles
+η = (φ, θ, ψ) (rad) as the paper writes them:
+
+    φ̈ = θ̇ψ̇ (I_y − I_z)/I_x − (J_r/I_x) θ̇ Ω_r + (l/I_x) U2
+    θ̈ = φ̇ψ̇ (I_z − I_x)/I_y + (J_r/I_y) φ̇ Ω_r + (l/I_y) U3
+    ψ̈ = φ̇θ̇ (I_x − I_y)/I_z + U4/I_z
+
+with the propeller speeds Ω_i (rad/s) of rotors 1 (+x), 2 (−y), 3 (−x), 4 (+y):
+
+    U2 = b(Ω4² − Ω2²)  [N],   U3 = b(Ω3² − Ω1²)  [N],
+    U4 = d(Ω1² + Ω3² − Ω2² − Ω4²)  [N·m],   Ω_r = Ω2 + Ω4 − Ω1 − Ω3  [rad/s].
+
+Rotors 2 and 4 spin about +z (body), 1 and 3 about −z, so Ω_r·J_r is the net rotor angular
+momentum along +z and −ω × (J_r Ω_r ẑ) gives the signs of the gyroscopic terms above; each
+rotor's drag reaction opposes its spin, which gives U4's signs (the OCR of eq. 7 is unreadable;
+this is the physically consistent choice). Translations are locked (the joint is at the centre
+of mass), so thrust only enters through U2, U3. Each propulsion group is the motor model of
+:mod:`hil.plants.motor` (eq. 13), driven by its motor module's PWM.
+
+Parameters: I_x = I_y = 7.5e-3, I_z = 1.3e-2 kg·m², l = 0.23 m, b, d, J_r from
+:class:`~hil.plants.motor.MotorParams` — all (S) proxies from later OS4 papers (reference.md);
+motor constants (A).
+
+Sensors (all (A), an MT9-B-like IMU at ``imu_div`` plant steps, 500 Hz by default):
+accelerometer (specific force R^T·(0, 0, g), 1 mg/count, σ = 10 mg, bias), magnetometer
+(Earth field (210, 0, −420) mG in the earth frame x-north/z-up, 1 mG/count, σ = 5 mG), gyro
+(body rates from the Euler rates, Q11 rad/s, σ = 0.01 rad/s, bias (0.03, −0.02, 0.015) rad/s).
+Noise from a seeded generator: the same seed gives the same run. Four encoders as
+:class:`~hil.plants.motor.OS4MotorPlant` (counts per step on MOTOR_SPEED, node IDs 1..4).
+
+The bench is held at ``initial_angles`` for ``hold_s`` s (the joint clamped while the IMU
+calibrates and the rotors spin up), then released.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hil.errors import ConfigError
+from hil.plants.base import PlantModel, SensorFrame
+from hil.plants.motor import TWO_PI, MotorParams, motor_derivative
+from hil.protocol.codec import Frame
+
+__all__ = [
+    "GYRO_LSB",
+    "IMUModel",
+    "OS4BenchPlant",
+    "OS4Params",
+    "SENTINEL",
+    "body_rates",
+    "euler_to_quat",
+    "rotation",
+    "rotor_inputs",
+]
+
+G0 = 9.80665  # m/s², 1 g
+GYRO_LSB = 1.0 / 2048.0  # rad/s per count (Q11)
+SENTINEL = -32768  # "no data" in an IMU raw field
+MAG_EARTH_MG = (210.0, 0.0, -420.0)  # Earth field in the earth frame (x north, z up), mG (A)
+
+
+@dataclass(frozen=True)
+class OS4Params:
+    """Airframe constants (SI). (S) proxies from later OS4 papers (reference.md)."""
+
+    Ix: float = 7.5e-3  # kg·m² (S)
+    Iy: float = 7.5e-3  # kg·m² (S)
+    Iz: float = 1.3e-2  # kg·m² (S)
+    l: float = 0.23  # rotor arm, m (S)
+
+    def __post_init__(self) -> None:
+        for name in ("Ix", "Iy", "Iz", "l"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"os4 parameter {name} must be finite and > 0, got {v}")
+
+
+@dataclass(frozen=True)
+class IMUModel:
+    """IMU noise and bias (A). σ in sensor units per sample; biases per axis."""
+
+    gyro_sigma: float = 0.01  # rad/s
+    gyro_bias: tuple[float, float, float] = (0.03, -0.02, 0.015)  # rad/s
+    accel_sigma: float = 10.0  # mg
+    accel_bias: tuple[float, float, float] = (5.0, -4.0, 6.0)  # mg
+    mag_sigma: float = 5.0  # mG
+    mag_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)  # mG
+
+
+def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
+    """Body → earth rotation matrix R = Rz(ψ)·Ry(θ)·Rx(φ) (ZYX Euler, rad)."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return np.array([
+        [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
+        [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
+        [-st, ct * sf, ct * cf],
+    ])
+
+
+def euler_to_quat(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of the body → earth rotation (ZYX Euler angles, rad)."""
+    cf, sf = math.cos(phi / 2), math.sin(phi / 2)
+    ct, st = math.cos(theta / 2), math.sin(theta / 2)
+    cp, sp = math.cos(psi / 2), math.sin(psi / 2)
+    return (cf * ct * cp + sf * st * sp, sf * ct * cp - cf * st * sp,
+            cf * st * cp + sf * ct * sp, cf * ct * sp - sf * st * cp)
+
+
+def body_rates(eta: Sequence[float], eta_dot: Sequence[float]) -> tuple[float, float, float]:
+    """Body rates (p, q, r) in rad/s from the Euler angles and their rates."""
+    phi, theta = eta[0], eta[1]
+    dphi, dtheta, dpsi = eta_dot
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    return (dphi - st * dpsi, cf * dtheta + sf * ct * dpsi, -sf * dtheta + cf * ct * dpsi)
+
+
+def rotor_inputs(mp: MotorParams, omega_prop: Sequence[float]) -> tuple[float, float, float,
+                                                                        float]:
+    """(U2 [N], U3 [N], U4 [N·m], Ω_r [rad/s]) of eq. (9) from the propeller speeds."""
+    w1, w2, w3, w4 = omega_prop
+    s1, s2, s3, s4 = w1 * w1, w2 * w2, w3 * w3, w4 * w4
+    return (mp.b * (s4 - s2), mp.b * (s3 - s1), mp.d * (s1 + s3 - s2 - s4), w2 + w4 - w1 - w3)
+
+
+class OS4BenchPlant(PlantModel):
+    """The OS4 bench (see the module docstring).
+
+    :param initial_angles: (φ, θ, ψ) at release, rad.
+    :param hold_s: the joint is clamped for this long, s.
+    :param substeps: RK4 sub-steps per plant step.
+    :param seed: IMU noise seed.
+    :param imu_node: node ID of the IMU node (raw frames go to it).
+    :param att_node: node ID of the attitude node (its IMU_EULER frames are awaited).
+    :param motor_nodes: node IDs of the four motor modules, rotors 1..4.
+    :param imu_div: plant steps per IMU raw sample.
+    :param out_div: plant steps per IMU orientation output (a multiple of ``imu_div``).
+    :param speed_loop: False: the encoders are not fed back (MOTOR_SPEED counts 0), so a motor
+        module with KI = 0 is a static setpoint → duty map (the paper's open-loop case).
+    :param imu_noise: False: no noise and no bias (ideal IMU).
+    :param imu_fault: ``{"t": s, "kind": "sentinel" | "range"}``: from t on every IMU raw
+        frame carries the no-data sentinel, or out-of-range counts.
+    :param omega0: initial motor speed, rad/s (all four).
+    :param airframe: :class:`OS4Params` fields.
+    :param motor: :class:`~hil.plants.motor.MotorParams` fields.
+    """
+
+    name = "os4_bench"
+
+    def __init__(
+        self,
+        initial_angles: Sequence[float] = (0.0, 0.0, 0.0),
+        hold_s: float = 0.5,
+        substeps: int = 4,
+        seed: int = 1,
+        imu_node: int = 5,
+        att_node: int = 6,
+        motor_nodes: Sequence[int] = (1, 2, 3, 4),
+        imu_div: int = 2,
+        out_div: int = 10,
+        speed_loop: bool = True,
+        imu_noise: bool = True,
+        imu_fault: Mapping[str, Any] | None = None,
+        omega0: float = 0.0,
+        airframe: Mapping[str, float] | None = None,
+        motor: Mapping[str, float] | None = None,
+    ) -> None:
+        try:
+            self.ap = OS4Params(**dict(airframe or {}))
+            self.mp = MotorParams(**dict(motor or {}))
+        except TypeError as exc:
+            raise ConfigError(f"os4_bench: {exc}") from exc
+        if len(initial_angles) != 3 or not all(math.isfinite(a) for a in initial_angles):
+            raise ConfigError("initial_angles must be three finite angles, rad")
+        if len(motor_nodes) != 4:
+            raise ConfigError("motor_nodes must name four nodes")
+        if substeps < 1 or imu_div < 1 or out_div < 1 or out_div % imu_div:
+            raise ConfigError("substeps, imu_div >= 1 and out_div a multiple of imu_div")
+        if imu_fault is not None and imu_fault.get("kind") not in ("sentinel", "range"):
+            raise ConfigError("imu_fault.kind must be sentinel or range")
+        self.eta = [float(a) for a in initial_angles]
+        self.eta_dot = [0.0, 0.0, 0.0]
+        self.omega_m = [float(omega0)] * 4  # motor speeds, rad/s
+        self.theta_m = [0.0] * 4  # motor angles, rad
+        self.duty = [0] * 4
+        self.hold_s = hold_s
+        self.substeps = substeps
+        self.imu_node, self.att_node = imu_node, att_node
+        self.motor_nodes = tuple(motor_nodes)
+        self.imu_div, self.out_div = imu_div, out_div
+        self.speed_loop = speed_loop
+        self.imu = IMUModel() if imu_noise else IMUModel(0.0, (0.0,) * 3, 0.0, (0.0,) * 3, 0.0)
+        self.imu_fault = dict(imu_fault) if imu_fault is not None else None
+        self.t = 0.0
+        self._rng = np.random.default_rng(seed)
+        self._last_count = [0] * 4
+
+    # --- actuators ------------------------------------------------------------------------
+    def actuator_keys(self) -> frozenset[tuple[str, int]]:
+        return frozenset(("MOTOR_PWM", n) for n in self.motor_nodes)
+
+    def barrier_frames(self) -> tuple[str, ...]:
+        return ("IMU_EULER", "MOTOR_SETPOINT")
+
+    def apply(self, frame: Frame) -> bool:
+        if frame.name != "MOTOR_PWM" or frame.node not in self.motor_nodes:
+            return False
+        i = self.motor_nodes.index(frame.node)
+        self.duty[i] = min(max(int(frame["duty"]), 0), self.mp.pwm_max)
+        return True
+
+    # --- dynamics -------------------------------------------------------------------------
+    @property
+    def omega_prop(self) -> list[float]:
+        """Propeller speeds Ω_i, rad/s."""
+        return [w / self.mp.r for w in self.omega_m]
+
+    def derivative(self, x: Sequence[float], volts: Sequence[float], held: bool) -> list[float]:
+        """d/dt of x = [φ θ ψ φ̇ θ̇ ψ̇ ω_m1..4 θ_m1..4] (rad, rad/s), eq. (9) and (13)."""
+        ap, mp = self.ap, self.mp
+        wm = x[6:10]
+        u2, u3, u4, om_r = rotor_inputs(mp, [w / mp.r for w in wm])
+        dphi, dth, dpsi = x[3], x[4], x[5]
+        if held:
+            acc = [0.0, 0.0, 0.0]
+            rates = [0.0, 0.0, 0.0]
+        else:
+            acc = [
+                dth * dpsi * (ap.Iy - ap.Iz) / ap.Ix - mp.J_r / ap.Ix * dth * om_r
+                + ap.l / ap.Ix * u2,
+                dphi * dpsi * (ap.Iz - ap.Ix) / ap.Iy + mp.J_r / ap.Iy * dphi * om_r
+                + ap.l / ap.Iy * u3,
+                dphi * dth * (ap.Ix - ap.Iy) / ap.Iz + u4 / ap.Iz,
+            ]
+            rates = [dphi, dth, dpsi]
+        dwm = [motor_derivative(mp, w, v) for w, v in zip(wm, volts, strict=True)]
+        return [*rates, *acc, *dwm, *wm]
+
+    def advance(self, dt_s: float) -> None:
+        volts = [self.mp.v_bat * d / self.mp.pwm_max for d in self.duty]
+        held = self.t < self.hold_s - 1e-12
+        x = [*self.eta, *self.eta_dot, *self.omega_m, *self.theta_m]
+        h = dt_s / self.substeps
+        f = self.derivative
+        for _ in range(self.substeps):
+            k1 = f(x, volts, held)
+            k2 = f([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], volts, held)
+            k3 = f([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], volts, held)
+            k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], volts, held)
+            x = [a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
+                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+        self.eta, self.eta_dot = x[0:3], x[3:6]
+        self.omega_m, self.theta_m = x[6:10], x[10:14]
+        self.t += dt_s
+
+    # --- sensors --------------------------------------------------------------------------
+    def imu_frames(self, step: int) -> list[SensorFrame]:
+        """The three IMU raw frames of ``step`` (accel, mag, then gyro: the IMU ticks on it)."""
+        im, rng = self.imu, self._rng
+        rt = rotation(*self.eta).T
+        f_b = rt @ np.array([0.0, 0.0, 1000.0])  # specific force at rest on the joint, mg
+        m_b = rt @ np.array(MAG_EARTH_MG)
+        w_b = body_rates(self.eta, self.eta_dot)
+        n = rng.standard_normal(9)
+        acc = [f_b[i] + im.accel_bias[i] + im.accel_sigma * n[i] for i in range(3)]
+        mag = [m_b[i] + im.mag_bias[i] + im.mag_sigma * n[3 + i] for i in range(3)]
+        gyr = [(w_b[i] + im.gyro_bias[i] + im.gyro_sigma * n[6 + i]) / GYRO_LSB
+               for i in range(3)]
+
+        def q(v: float) -> int:
+            return max(-32767, min(32767, round(v)))
+
+        a, m, g = [q(v) for v in acc], [q(v) for v in mag], [q(v) for v in gyr]
+        if self.imu_fault is not None and self.t >= float(self.imu_fault.get("t", 0.0)) - 1e-12:
+            if self.imu_fault["kind"] == "sentinel":
+                a = m = g = [SENTINEL] * 3
+            else:
+                a, m, g = [32000, -32000, 32000], [32000] * 3, [32767, 0, -32767]
+        seq = step & 0xFFFF
+        return [
+            SensorFrame("IMU_ACCEL", self.imu_node, {"seq": seq, "x": a[0], "y": a[1],
+                                                     "z": a[2]}),
+            SensorFrame("IMU_MAG", self.imu_node, {"seq": seq, "x": m[0], "y": m[1], "z": m[2]}),
+            SensorFrame("IMU_GYRO", self.imu_node, {"seq": seq, "x": g[0], "y": g[1],
+                                                    "z": g[2]}),
+        ]
+
+    def speed_frames(self, step: int) -> list[SensorFrame]:
+        """MOTOR_SPEED of the four encoders (counts over the last step)."""
+        out = []
+        for i, node in enumerate(self.motor_nodes):
+            count = math.floor(self.theta_m[i] * self.mp.counts_per_rev / TWO_PI)
+            delta = max(-32768, min(32767, count - self._last_count[i]))
+            self._last_count[i] = count
+            out.append(SensorFrame("MOTOR_SPEED", node, {
+                "seq": step & 0xFFFF, "counts": delta if self.speed_loop else 0, "flags": 0}))
+        return out
+
+    def sample(self, step: int) -> list[SensorFrame]:
+        imu = self.imu_frames(step) if step % self.imu_div == 0 else []
+        return imu + self.speed_frames(step)
+
+    def stages(self, step: int) -> list[tuple[list[SensorFrame], frozenset[tuple[str, int]]]]:
+        """IMU raw → IMU_EULER (at output steps) → 4 MOTOR_SETPOINT → MOTOR_SPEED → MOTOR_PWM."""
+        out: list[tuple[list[SensorFrame], frozenset[tuple[str, int]]]] = []
+        imu = self.imu_frames(step) if step % self.imu_div == 0 else []
+        if step % self.out_div == 0:
+            out.append((imu, frozenset({("IMU_EULER", self.att_node)})))
+            out.append(([], frozenset(("MOTOR_SETPOINT", n) for n in self.motor_nodes)))
+        elif imu:
+            out.append((imu, frozenset()))
+        out.append((self.speed_frames(step), self.actuator_keys()))
+        return out
+
+    def truth(self) -> dict[str, float]:
+        om = self.omega_prop
+        u2, u3, u4, om_r = rotor_inputs(self.mp, om)
+        p, q, r = body_rates(self.eta, self.eta_dot)
+        row = {"phi": self.eta[0], "theta": self.eta[1], "psi": self.eta[2],
+               "p": p, "q": q, "r": r}
+        for i in range(4):
+            row[f"Omega{i + 1}"] = om[i]
+        for i in range(4):
+            row[f"duty{i + 1}"] = float(self.duty[i])
+        row.update({"U2": u2, "U3": u3, "U4": u4, "Omega_r": om_r})
+        return row

@@ -1,0 +1,354 @@
+"""The gateway's links: bad input, floods, MAVLink 2 signing, routing between endpoints, loops
+between two gateways, link statistics and the .tlog (read by pymavlink's mavlogdump)."""
+
+from __future__ import annotations
+
+import random
+import shutil
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from gateway.signing import SigningConfig, key_from_passphrase, signing_timestamp_now
+from gateway.testing import GatewayRig, free_udp_port
+from hil.gcs import GroundStation
+from hil.mavlink import connect
+
+KEY = key_from_passphrase("hilgate test key")
+
+
+def encoder(system: int = 255, component: int = 190, key: bytes | None = None,
+            timestamp: int | None = None) -> Any:
+    """A sans-IO pymavlink encoder (optionally signing)."""
+    m = mav.MAVLink(None, srcSystem=system, srcComponent=component)
+    if key is not None:
+        m.signing.secret_key = key
+        m.signing.sign_outgoing = True
+        m.signing.link_id = 0
+        m.signing.timestamp = timestamp if timestamp is not None else signing_timestamp_now()
+    return m
+
+
+def pack(enc: Any, msg: Any) -> bytes:
+    buf: bytes = msg.pack(enc)
+    enc.seq = (enc.seq + 1) % 256
+    return buf
+
+
+@pytest.fixture
+def rig() -> Iterator[GatewayRig]:
+    with GatewayRig() as r:
+        r.ground_station().wait_ready(10.0)
+        yield r
+
+
+@pytest.fixture
+def sock() -> Iterator[socket.socket]:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def link_stats(rig: GatewayRig, i: int = 0) -> Any:
+    return rig.gw.mav.router.links[i].stats
+
+
+def settle(pred: Any, timeout_s: float = 3.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def still_serving(rig: GatewayRig) -> None:
+    assert rig._stations[0].read_param("N1_KP") == pytest.approx(10.0)  # over CAN, too
+
+
+# --- bad input ------------------------------------------------------------------------------
+def test_random_bytes_are_counted_and_dropped(rig: GatewayRig, sock: socket.socket) -> None:
+    rng = random.Random(6)
+    before = rig.gw.mav.dropped_packets
+    for _ in range(200):
+        blob = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))
+        sock.sendto(blob, ("127.0.0.1", rig.port))
+    settle(lambda: rig.gw.mav.dropped_packets - before >= 150)
+    assert rig.gw.mav.dropped_packets - before >= 150
+    still_serving(rig)
+
+
+def test_truncated_packet_does_not_swallow_the_next(rig: GatewayRig, sock: socket.socket
+                                                    ) -> None:
+    enc = encoder()
+    good = pack(enc, enc.param_request_read_encode(1, 1, b"N1_KI", -1))
+    sock.sendto(good[:-5], ("127.0.0.1", rig.port))
+    sock.sendto(good, ("127.0.0.1", rig.port))
+    gcs = rig._stations[0]
+    # the answer goes to the socket that asked: read it there
+    sock.settimeout(3.0)
+    parser = mav.MAVLink(None)
+    got = None
+    deadline = time.monotonic() + 3.0
+    while got is None and time.monotonic() < deadline:
+        for m in parser.parse_buffer(sock.recv(4096)) or []:
+            if m.get_type() == "PARAM_VALUE" and m.param_id == "N1_KI":
+                got = m
+    assert got is not None and got.param_value == pytest.approx(148 / 1024)
+    assert link_stats(rig).truncated == 1
+    assert gcs is not None
+
+
+def test_crc_broken_packet_is_counted_as_crc_error(rig: GatewayRig, sock: socket.socket
+                                                    ) -> None:
+    enc = encoder()
+    good = pack(enc, enc.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                             1, 0, 0, 0, 0, 0, 0))
+    bad = good[:-2] + bytes([good[-2] ^ 0x55, good[-1]])
+    sock.sendto(bad, ("127.0.0.1", rig.port))
+    settle(lambda: link_stats(rig).crc_errors == 1)
+    assert link_stats(rig).crc_errors == 1
+    assert rig.gw.mav.commands_executed == 0  # never acted on
+    assert rig.runner.node.state != 2
+    still_serving(rig)
+
+
+def test_unknown_message_id_is_counted_not_handled(rig: GatewayRig, sock: socket.socket
+                                                    ) -> None:
+    payload = b"\x01\x02\x03\x04"
+    hdr = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, 0, 255, 190, 0xBCDE, 0x0A)
+    sock.sendto(hdr + payload + b"\x00\x00", ("127.0.0.1", rig.port))
+    settle(lambda: link_stats(rig).unknown_ids == 1)
+    assert link_stats(rig).unknown_ids == 1
+    still_serving(rig)
+
+
+def test_oversize_fields_and_payloads(rig: GatewayRig, sock: socket.socket) -> None:
+    gcs = rig._stations[0]
+    # a full 16-character unknown name (no NUL): answered with PARAM_ERROR naming it whole
+    gcs.conn.mav.param_request_read_send(1, 1, b"N1_XXXXXXXXXXXXX", -1)
+    e = gcs.wait(lambda m: m.get_type() == "PARAM_ERROR", 3.0, "PARAM_ERROR")
+    assert e.param_id == "N1_XXXXXXXXXXXXX"
+    # a payload longer than the message (extension bytes we don't know): decoded, served
+    body = struct.pack("<hBB16s", -1, 1, 1, b"N1_KP") + b"\xAA" * 40
+    hdr = struct.pack("<BBBBBBBHB", 0xFD, len(body), 0, 0, 9, 255, 190,
+                      mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ, 0)
+    crc = mav.x25crc(hdr[1:] + body)
+    crc.accumulate(bytes([mav.MAVLink_param_request_read_message.crc_extra]))
+    sock.sendto(hdr + body + struct.pack("<H", crc.crc), ("127.0.0.1", rig.port))
+    sock.settimeout(3.0)
+    parser = mav.MAVLink(None)
+    got = None
+    deadline = time.monotonic() + 3.0
+    while got is None and time.monotonic() < deadline:
+        for m in parser.parse_buffer(sock.recv(4096)) or []:
+            if m.get_type() == "PARAM_VALUE" and m.param_id == "N1_KP":
+                got = m
+    assert got is not None
+    # a length byte claiming more than the datagram holds: truncated, counted
+    before = link_stats(rig).truncated
+    sock.sendto(hdr[:1] + b"\xff" + hdr[2:] + body[:10], ("127.0.0.1", rig.port))
+    settle(lambda: link_stats(rig).truncated == before + 1)
+    assert link_stats(rig).truncated == before + 1
+    still_serving(rig)
+
+
+def test_flood_is_bounded_and_the_daemon_keeps_serving(rig: GatewayRig, sock: socket.socket
+                                                        ) -> None:
+    enc = encoder(system=77)
+    hb = pack(enc, enc.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    junk = bytes(range(256))
+    t0 = time.monotonic()
+    for i in range(20_000):
+        sock.sendto(hb if i % 2 else junk, ("127.0.0.1", rig.port))
+    flood_s = time.monotonic() - t0
+    still_serving(rig)  # within read_param's 3 s
+    st = link_stats(rig)
+    assert st.packets_rx > 1000 and st.bad_data > 500
+    assert flood_s < 30
+
+
+def test_param_list_flood_is_not_amplified(rig: GatewayRig, sock: socket.socket) -> None:
+    enc = encoder()
+    req = pack(enc, enc.param_request_list_encode(1, 1))
+    for _ in range(300):
+        sock.sendto(req, ("127.0.0.1", rig.port))
+    sock.settimeout(0.5)
+    parser = mav.MAVLink(None)
+    n = 0
+    try:
+        while True:
+            for m in parser.parse_buffer(sock.recv(65536)) or []:
+                n += m.get_type() == "PARAM_VALUE"
+    except TimeoutError:
+        pass
+    assert 10 <= n < 300 * 10 // 4  # each request restarts the list, no 3000 replies
+    still_serving(rig)
+
+
+# --- signing --------------------------------------------------------------------------------
+@pytest.fixture
+def signed() -> Iterator[GatewayRig]:
+    with GatewayRig(signing=SigningConfig(KEY)) as r:
+        gcs = r.ground_station()
+        gcs.conn.setup_signing(KEY, sign_outgoing=True)
+        gcs.wait_ready(10.0)
+        yield r
+
+
+def arm_packet(enc: Any, confirmation: int = 0) -> bytes:
+    return pack(enc, enc.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM,
+                                             confirmation, 1, 0, 0, 0, 0, 0, 0))
+
+
+def guard(rig: GatewayRig) -> Any:
+    g = rig.gw.mav.router.links[0].guard
+    assert g is not None
+    return g.stats
+
+
+def test_signed_commands_are_served(signed: GatewayRig) -> None:
+    gcs = signed._stations[0]
+    assert gcs.arm(True) == mav.MAV_RESULT_ACCEPTED
+    hb = gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1, 3.0, "hb")
+    assert hb._signed  # the gateway signs what it sends on the link
+
+
+def test_unsigned_forged_and_replayed_commands_are_refused_and_counted(
+        signed: GatewayRig, sock: socket.socket) -> None:
+    addr = ("127.0.0.1", signed.port)
+    sock.sendto(arm_packet(encoder()), addr)  # unsigned
+    sock.sendto(arm_packet(encoder(key=key_from_passphrase("wrong"))), addr)  # forged
+    genuine = arm_packet(encoder(system=254, key=KEY))
+    sock.sendto(genuine, addr)  # executed once
+    sock.sendto(genuine, addr)  # replayed
+    settle(lambda: guard(signed).rejected >= 3)
+    st = guard(signed)
+    assert (st.unsigned_rejected, st.forged, st.replayed) == (1, 1, 1)
+    settle(lambda: signed.gw.mav.commands_executed == 1)
+    assert signed.gw.mav.commands_executed == 1
+    # RADIO_STATUS is allowed unsigned
+    enc = encoder(system=51, component=68)
+    sock.sendto(pack(enc, enc.radio_status_encode(200, 190, 100, 10, 10, 0, 0)), addr)
+    settle(lambda: guard(signed).unsigned_accepted == 1)
+    assert guard(signed).unsigned_accepted == 1
+
+
+def test_forged_future_timestamp_does_not_lock_out_the_sender(signed: GatewayRig,
+                                                              sock: socket.socket) -> None:
+    addr = ("127.0.0.1", signed.port)
+    now = signing_timestamp_now()
+    # pymavlink's check_signature would store this timestamp before finding the bad signature
+    forged = encoder(system=254, key=key_from_passphrase("attacker"), timestamp=now + 10**9)
+    sock.sendto(arm_packet(forged), addr)
+    settle(lambda: guard(signed).forged == 1)
+    sock.sendto(arm_packet(encoder(system=254, key=KEY, timestamp=now + 100)), addr)
+    settle(lambda: signed.gw.mav.commands_executed == 1)
+    assert signed.gw.mav.commands_executed == 1 and guard(signed).forged == 1
+
+
+def test_per_link_signing_leaves_other_links_open() -> None:
+    port, p2 = free_udp_port(), free_udp_port()
+    rig = GatewayRig(endpoints=[f"udpin:127.0.0.1:{port}", f"udpin:127.0.0.1:{p2}"],
+                     signing=SigningConfig(KEY), signed_links=[0])
+    with rig:
+        open_gcs = rig.ground_station(f"udpout:127.0.0.1:{p2}")
+        open_gcs.wait_ready()
+        assert open_gcs.arm(True) == mav.MAV_RESULT_ACCEPTED  # unsigned link 1
+        signed_side = rig.ground_station(f"udpout:127.0.0.1:{port}")
+        with pytest.raises(TimeoutError):
+            signed_side.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, timeout_s=0.5, retries=1)
+        assert rig.gw.mav.router.links[0].guard is not None
+        assert rig.gw.mav.router.links[1].guard is None
+
+
+# --- routing --------------------------------------------------------------------------------
+def test_routing_by_target_between_endpoints() -> None:
+    p0, p1 = free_udp_port(), free_udp_port()
+    with GatewayRig(endpoints=[f"udpin:127.0.0.1:{p0}", f"udpin:127.0.0.1:{p1}"]) as rig:
+        gcs = rig.ground_station(f"udpout:127.0.0.1:{p0}")
+        gcs.wait_ready()
+        other = connect(f"udpout:127.0.0.1:{p1}", system=2, component=1)  # another vehicle
+        try:
+            deadline = time.monotonic() + 5
+            seen_by_gcs = None
+            while seen_by_gcs is None and time.monotonic() < deadline:
+                other.mav.heartbeat_send(mav.MAV_TYPE_ROVER, mav.MAV_AUTOPILOT_GENERIC, 0, 0, 4)
+                try:
+                    seen_by_gcs = gcs.wait(lambda m: m.get_type() == "HEARTBEAT"
+                                           and m.get_srcSystem() == 2, 0.3, "vehicle 2")
+                except TimeoutError:
+                    pass
+            assert seen_by_gcs is not None  # broadcast forwarded link 1 → link 0
+            gcs.conn.mav.command_long_send(2, 1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0,
+                                           0)
+            got = other.recv_match(type="COMMAND_LONG", blocking=True, timeout=3)
+            assert got is not None and got.target_system == 2
+            assert got.get_srcSystem() == 255  # forwarded unchanged
+            # and the gateway did not act on a command for system 2
+            with pytest.raises(TimeoutError):
+                gcs.wait(lambda m: m.get_type() == "COMMAND_ACK", 0.5, "ack")
+            assert rig.gw.mav.router.links[0].stats.forwarded_in >= 1
+        finally:
+            other.close()
+
+
+def test_tcp_server_endpoint() -> None:
+    from hil.bus.relay import free_port
+
+    port = free_port()
+    with GatewayRig(endpoints=[f"tcpin:127.0.0.1:{port}"]) as rig:
+        gcs = rig.ground_station(f"tcp:127.0.0.1:{port}")
+        gcs.wait_ready()
+        assert gcs.fetch_params()["N1_SPD_MAX"] == 120
+
+
+def test_no_loop_between_two_gateways() -> None:
+    p0, p1, p2 = free_udp_port(), free_udp_port(), free_udp_port()
+    a = GatewayRig(endpoints=[f"udpin:127.0.0.1:{p0}", f"udpin:127.0.0.1:{p1}",
+                              f"udpin:127.0.0.1:{p2}"])
+    b = GatewayRig(endpoints=[f"udpout:127.0.0.1:{p1}", f"udpout:127.0.0.1:{p2}"], system=2)
+    with a, b:
+        gcs = a.ground_station(f"udpout:127.0.0.1:{p0}")
+        gcs.wait_ready()
+        gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2, 5.0,
+                 "gateway 2 through gateway 1")
+        time.sleep(2.0)
+        rx = sum(link.stats.packets_rx for link in a.gw.mav.router.links[1:])
+        loops = sum(link.stats.loops for link in a.gw.mav.router.links)
+        loops += sum(link.stats.loops for link in b.gw.mav.router.links)
+    assert loops > 0
+    # without loop breaking every broadcast would circle between the two gateways forever
+    assert rx < 400
+
+
+def test_sequence_gaps_are_counted(rig: GatewayRig, sock: socket.socket) -> None:
+    enc = encoder(system=42)
+    for seq in (0, 1, 5, 6):
+        enc.seq = seq
+        sock.sendto(pack(enc, enc.heartbeat_encode(6, 8, 0, 0, 4)), ("127.0.0.1", rig.port))
+    settle(lambda: link_stats(rig).seq_gaps == 3)
+    assert link_stats(rig).seq_gaps == 3
+    assert rig.gw.mav.stats()["links"][rig.gw.mav.router.links[0].name]["seq_gaps"] == 3
+
+
+def test_tlog_is_read_by_mavlogdump(tmp_path: Path) -> None:
+    tlog = tmp_path / "gw.tlog"
+    with GatewayRig(tlog=tlog) as rig:
+        gcs = rig.ground_station()
+        gcs.wait_ready()
+        assert gcs.arm(True) == mav.MAV_RESULT_ACCEPTED
+    tool = shutil.which("mavlogdump.py")
+    cmd = [tool] if tool else [sys.executable, "-m", "pymavlink.tools.mavlogdump"]
+    out = subprocess.run([*cmd, "--types", "HEARTBEAT,COMMAND_LONG,COMMAND_ACK", str(tlog)],
+                         capture_output=True, text=True, timeout=60, check=True).stdout
+    assert "COMMAND_ACK" in out and "COMMAND_LONG" in out and "HEARTBEAT" in out
+    # timestamps are the 8-byte µs since the epoch: mavlogdump prints today's date
+    assert time.strftime("%Y-%m-%d") in out
