@@ -125,7 +125,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step-seconds", type=float, default=1.0, help="rate step length, s")
     p.add_argument("--no-rate", action="store_true", help="skip the rate-to-loss steps")
     p.add_argument("--timeout", type=float, default=1.0,
-                   help="give a round trip up after this long, s (default 1)")
+                   help="give a round trip up after this long, s (default 1); no answer to "
+                   "the first request within 5x this is an error")
 
 
 def _validate(args: argparse.Namespace) -> list[int]:
@@ -339,7 +340,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         result.config["conn"] = conn
         link = _Link(conn)
         try:
-            _first_answer(link, 5.0)
+            _first_answer(link, max(0.5, 5 * args.timeout))
             result.extra["lost_round_trips"] = _round_trips(link, args, m)
             if not args.no_rate:
                 result.extra["rate_steps"] = _rate_steps(link, steps, args.step_seconds)

@@ -29,6 +29,10 @@ timeline:
     param_read: [N1_REF1, N1_REF2, N1_CTRL, N1_T_BRK, N1_T_SW]
   - t: 0.0
     arm: true
+  # bad input, end to end: releasing the brakes before the rotor is at speed is refused
+  # (MAV_CMD_USER_1, param2 = 1 release; MAV_RESULT_DENIED = 2)
+  - t: 2.0
+    command: {command: 31010, params: [0, 1], expect: 2}
   - t: 17.0
     param_set: {N1_REF1: 0.3}
   - t: 25.0
