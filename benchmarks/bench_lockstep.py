@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -75,11 +76,19 @@ def run_full(scenario: Path, transport: str, out: Path) -> dict[str, Any]:
     wall = float(metrics["run"]["wall_s"])
     sim = float(yaml.safe_load(scenario.read_text())["duration_s"])
     return {"wall_s": wall, "sim_s": sim, "speedup": sim / wall, "process_wall_s": total,
-            "exit": proc.returncode, "passed": bool(metrics.get("pass"))}
+            "exit": proc.returncode, "passed": bool(metrics.get("pass")),
+            "load_avg_1min": os.getloadavg()[0]}
+
+
+def cpu_ticks(pid: int) -> tuple[int, int]:
+    """(user, system) CPU time of a process, clock ticks (``/proc/PID/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]), int(fields[12])
 
 
 def run_core(transport: str, sim_seconds: float, tmp: Path) -> dict[str, Any]:
-    """Hub/relay + plant + MCU, driven to ``sim_seconds`` with one SIM_CONTROL."""
+    """Hub/relay + plant + MCU, driven to ``sim_seconds`` with one SIM_CONTROL; also the CPU
+    time each process spent per step (user and kernel, µs)."""
     server: HubProcess | RelayProcess = (HubProcess() if transport == "hub"
                                          else RelayProcess()).start()
     procs: list[subprocess.Popen[bytes]] = []
@@ -118,13 +127,24 @@ def run_core(transport: str, sim_seconds: float, tmp: Path) -> dict[str, Any]:
         # warm-up: 100 steps (first frames, imports), then the timed run
         ctl.send(codec.encode("SIM_CONTROL", 0, command=SimCommand.RUN_UNTIL, step=100))
         wait_status(lambda f: f["step"] >= 100 and f["state"] != SimState.RUNNING, 30.0)
+        pids = {"bus": server.pid, "mcu": procs[0].pid, "plant": procs[1].pid}
+        before = {k: cpu_ticks(v) for k, v in pids.items() if v is not None}
         t0 = time.monotonic()
         ctl.send(codec.encode("SIM_CONTROL", 0, command=SimCommand.RUN_UNTIL, step=100 + steps))
         wait_status(lambda f: f["step"] >= 100 + steps and f["state"] != SimState.RUNNING,
                     sim_seconds * 20 + 30)
         wall = time.monotonic() - t0
+        hz = os.sysconf("SC_CLK_TCK")
+        cpu: dict[str, dict[str, float]] = {}
+        for k, (u0, s0) in before.items():
+            pid = pids[k]
+            assert pid is not None
+            u1, s1 = cpu_ticks(pid)
+            cpu[k] = {"user_us_per_step": (u1 - u0) / hz / steps * 1e6,
+                      "sys_us_per_step": (s1 - s0) / hz / steps * 1e6}
         return {"wall_s": wall, "sim_s": sim_seconds, "speedup": sim_seconds / wall,
-                "us_per_step": wall / steps * 1e6}
+                "us_per_step": wall / steps * 1e6, "cpu_per_step": cpu,
+                "load_avg_1min": os.getloadavg()[0]}
     finally:
         if ctl is not None:
             ctl.shutdown()

@@ -19,8 +19,8 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 from types import FrameType
+from typing import Any
 
 import can
 

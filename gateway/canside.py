@@ -19,7 +19,7 @@ import can
 from firmware_sim.eeprom import ParamStatus
 from firmware_sim.node import AckResult, Fault, NodeCommand, NodeState
 from hil.errors import PeerTimeoutError
-from hil.protocol.codec import BadFrame, Codec, Frame
+from hil.protocol.codec import BadFrame, BadReason, Codec, Frame
 
 __all__ = ["CanSide", "NodeInfo", "ParamEntry"]
 
@@ -92,6 +92,7 @@ class CanSide:
         self.on_event = on_event or (lambda severity, text: None)
         self.request_timeout_s = request_timeout_s
         self.malformed = 0
+        self.foreign = 0
         self.frames_rx = 0
         self._seq: dict[int, int] = {}
         self._pending: deque[Frame] = deque()
@@ -120,7 +121,10 @@ class CanSide:
             raw(msg)
         f = self.codec.decode(msg)
         if isinstance(f, BadFrame):
-            self.malformed += 1
+            if f.reason == BadReason.EXTENDED_ID:
+                self.foreign += 1  # 29-bit traffic (DroneCAN...): not ours, maybe forwarded
+            else:
+                self.malformed += 1
             return None
         self._dispatch(f)
         for listener in self.listeners:

@@ -27,7 +27,7 @@ PAYLOAD_LEN = 251
 OP_NONE, OP_TERMINATE, OP_RESET, OP_LIST, OP_OPEN_RO, OP_READ = 0, 1, 2, 3, 4, 5
 OP_CRC32, OP_BURST_READ = 14, 15
 OP_ACK, OP_NAK = 128, 129
-ERR_FAIL, ERR_INVALID_SESSION, ERR_NO_SESSIONS, ERR_EOF = 1, 4, 5, 6
+ERR_FAIL, ERR_INVALID_SESSION, ERR_EOF = 1, 4, 6
 ERR_UNKNOWN_COMMAND, ERR_FILE_NOT_FOUND = 7, 10
 
 PARAM_MAGIC = 0x671B
@@ -87,7 +87,7 @@ class FtpServer:
 
     :param files: called with a path (query string removed) at open time; returns the file's
         contents or None if there is no such file.
-    :param max_sessions: concurrent open files.
+    :param max_sessions: concurrent open files; opening one more closes the oldest.
     :param burst_packets: packets sent per BurstReadFile request.
     """
 
@@ -99,6 +99,7 @@ class FtpServer:
         self.sessions: dict[int, _Session] = {}
         self.requests = 0
         self.naks = 0
+        self.evicted = 0
 
     def handle(self, payload: bytes) -> list[bytes]:
         """Answer one request payload; returns the reply payloads (possibly none)."""
@@ -123,12 +124,14 @@ class FtpServer:
             content = self.files(path)
             if content is None:
                 return [self._nak(seq, session, opcode, ERR_FILE_NOT_FOUND)]
-            free = [s for s in range(self.max_sessions) if s not in self.sessions]
-            if not free:
-                return [self._nak(seq, session, opcode, ERR_NO_SESSIONS)]
-            sid = free[0]
-            self.sessions[sid] = _Session(content)
-            return [self._ack(seq, sid, opcode, 0, struct.pack("<I", len(content)))]
+            # the client picks the session number (MAVProxy, QGC) and ArduPilot keeps it:
+            # so do we; re-opening an open session is a retry and replaces it
+            if session not in self.sessions and len(self.sessions) >= self.max_sessions:
+                del self.sessions[next(iter(self.sessions))]  # oldest: a client gone silent
+                self.evicted += 1
+            self.sessions.pop(session, None)
+            self.sessions[session] = _Session(content)
+            return [self._ack(seq, session, opcode, 0, struct.pack("<I", len(content)))]
         if opcode in (OP_READ, OP_BURST_READ):
             s = self.sessions.get(session)
             if s is None:

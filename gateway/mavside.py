@@ -338,7 +338,8 @@ class MavlinkService:
             "texts_dropped": self.texts_dropped,
             "can_forward": {"forwarded": fw.forwarded, "dropped": fw.dropped,
                             "to_bus": fw.to_bus, "refused": fw.refused},
-            "can": {"frames_rx": self.can.frames_rx, "malformed": self.can.malformed},
+            "can": {"frames_rx": self.can.frames_rx, "malformed": self.can.malformed,
+                    "foreign": self.can.foreign},
         }
 
     # --- the loop body ----------------------------------------------------------------------

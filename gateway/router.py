@@ -174,6 +174,7 @@ class Router:
         self.links: list[Link] = []
         self.tlog = tlog
         self.routes: dict[tuple[int, int], set[int]] = {}
+        self.sent = 0  # our own messages sent (each to one or more links)
         self._seen: dict[tuple[int, int, int, int, int], tuple[float, int]] = {}
         self._seen_order: deque[tuple[float, tuple[int, int, int, int, int]]] = deque()
 
@@ -188,6 +189,7 @@ class Router:
     def send(self, msg: Any, to: tuple[int, int] | None = None) -> None:
         """Send one of our messages: to the links that reach its target — ``to`` (system,
         component), else the message's own target fields — or to all when unknown."""
+        self.sent += 1
         first: bytes | None = None
         if to is None:
             to = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))

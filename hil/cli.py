@@ -248,15 +248,22 @@ def _cmd_gateway(a: argparse.Namespace) -> int:
                         expect_nodes=a.expect_nodes)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``hil`` argument parser with every subcommand."""
+CORE_COMMANDS = frozenset({"run", "up", "bus", "plant", "mcu", "gateway"})
+
+
+def build_parser(*, skip_providers: bool = False) -> argparse.ArgumentParser:
+    """The ``hil`` argument parser with every subcommand.
+
+    ``skip_providers`` leaves out the optional commands (bench, controller, vm): their
+    imports (python-control, matplotlib) cost seconds of CPU in every rig process.
+    """
     parser = argparse.ArgumentParser(prog="hil", description="hilgate: hardware-in-the-loop "
                                      "firmware gateway (CAN, MAVLink, fixed-point MCU loops)")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_run, _add_up, _add_bus, _add_plant, _add_mcu, _add_gateway):
         add(sub)
-    for module in _PROVIDERS:
+    for module in () if skip_providers else _PROVIDERS:
         try:
             mod = importlib.import_module(module)
         except ImportError as exc:
@@ -277,8 +284,9 @@ def _unavailable(exc: Exception) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``hil`` console script."""
-    parser = build_parser()
-    a = parser.parse_args(argv)
+    args = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(skip_providers=bool(args) and args[0] in CORE_COMMANDS)
+    a = parser.parse_args(args)
     logging.basicConfig(level=logging.WARNING - 10 * min(a.verbose, 2),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:

@@ -198,7 +198,9 @@ class Rig:
                                    json.dumps(sc.plant_params), "--bus", bus, *rate, *mode,
                                    "--record", str(out / "plant.csv")], out / "plant.log")
         for n in sc.nodes:
-            stats = [] if self.lockstep else ["--stats", str(out / f"mcu{n.id}_pacing.json")]
+            # lockstep: the plant-lost watchdog is wall-clock; 5 s rides out load stalls
+            stats = ["--plant-timeout", repr(sc.plant_timeout_s)] if self.lockstep else [
+                "--stats", str(out / f"mcu{n.id}_pacing.json")]
             opts = ["--options", json.dumps(dict(n.options))] if n.options else []
             self.procs.start(f"mcu{n.id}", ["mcu", "--firmware", n.firmware, "--node", str(n.id),
                                             "--bus", bus, *rate, *mode, *stats, *opts, "--store",
@@ -207,8 +209,8 @@ class Rig:
         self.procs.start("gateway", ["gateway", "--bus", bus, "--mavlink", mav, *mode,
                                      "--tlog", str(out / "gateway.tlog"), "--expect-nodes",
                                      str(len(sc.nodes))], out / "gateway.log")
-        self.procs.wait_output("gateway", "gateway:")
-        self.procs.wait_output("plant", "plant ")
+        self.procs.wait_output("gateway", "gateway:", 60.0)
+        self.procs.wait_output("plant", "plant ", 60.0)
         if with_gcs:
             self.gcs = GroundStation(gcs_side(mav))
             deadline = time.monotonic() + 30.0

@@ -108,6 +108,7 @@ class Scenario:
     nodes: tuple[NodeSpec, ...]
     timeline: tuple[Step, ...]
     checks: Mapping[str, float]
+    plant_timeout_s: float = 5.0
 
     @property
     def period_s(self) -> float:
@@ -122,7 +123,7 @@ class Scenario:
 
 _TOP = {
     "name", "description", "rate_hz", "duration_s", "mode", "bus", "mavlink", "plant", "nodes",
-    "timeline", "checks",
+    "timeline", "checks", "plant_timeout_s",
 }
 
 
@@ -274,7 +275,17 @@ def load_scenario(ref: str | Path) -> Scenario:
         nodes=tuple(nodes),
         timeline=tuple(steps),
         checks=checks,
+        plant_timeout_s=_timeout(ctx, doc),
     )
+
+
+def _timeout(ctx: _Ctx, doc: _Map) -> float:
+    """Lockstep: wall seconds of plant silence before the nodes' failsafe (default 5)."""
+    v = float(ctx.get(doc, "plant_timeout_s", float, "", default=5.0))
+    if not (math.isfinite(v) and 0.05 <= v <= 600):
+        raise ctx.err(doc.lines["plant_timeout_s"], "plant_timeout_s",
+                      f"must be 0.05..600 s, got {v}")
+    return v
 
 
 def _plain(v: Any) -> Any:

@@ -69,8 +69,17 @@ def settle(pred: Any, timeout_s: float = 3.0) -> None:
         time.sleep(0.01)
 
 
-def still_serving(rig: GatewayRig) -> None:
-    assert rig._stations[0].read_param("N1_KP") == pytest.approx(10.0)  # over CAN, too
+def still_serving(rig: GatewayRig, within_s: float = 5.0) -> float:
+    """Read a parameter (over CAN, too), retrying as a ground station does: a UDP request
+    can be lost in a full socket buffer. Returns the seconds it took."""
+    t0 = time.monotonic()
+    while True:
+        try:
+            assert rig._stations[0].read_param("N1_KP", 0.5) == pytest.approx(10.0)
+            return time.monotonic() - t0
+        except TimeoutError:
+            if time.monotonic() - t0 > within_s:
+                raise
 
 
 # --- bad input ------------------------------------------------------------------------------
@@ -169,9 +178,12 @@ def test_flood_is_bounded_and_the_daemon_keeps_serving(rig: GatewayRig, sock: so
     for i in range(20_000):
         sock.sendto(hb if i % 2 else junk, ("127.0.0.1", rig.port))
     flood_s = time.monotonic() - t0
-    still_serving(rig)  # within read_param's 3 s
+    assert still_serving(rig) < 5.0
     st = link_stats(rig)
-    assert st.packets_rx > 1000 and st.bad_data > 500
+    # the kernel drops what overflows the socket buffer; what got in was counted, and each
+    # loop pass stopped at max_per_poll packets so the CAN side kept its turn
+    assert st.packets_rx > 200 and st.bad_data > 100
+    assert st.flood_deferred >= 1
     assert flood_s < 30
 
 
@@ -180,15 +192,17 @@ def test_param_list_flood_is_not_amplified(rig: GatewayRig, sock: socket.socket)
     req = pack(enc, enc.param_request_list_encode(1, 1))
     for _ in range(300):
         sock.sendto(req, ("127.0.0.1", rig.port))
-    sock.settimeout(0.5)
+    sock.settimeout(0.1)
     parser = mav.MAVLink(None)
     n = 0
-    try:
-        while True:
-            for m in parser.parse_buffer(sock.recv(65536)) or []:
-                n += m.get_type() == "PARAM_VALUE"
-    except TimeoutError:
-        pass
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        try:
+            data = sock.recv(65536)
+        except TimeoutError:
+            continue
+        for m in parser.parse_buffer(data) or []:
+            n += m.get_type() == "PARAM_VALUE"
     assert 10 <= n < 300 * 10 // 4  # each request restarts the list, no 3000 replies
     still_serving(rig)
 
@@ -280,7 +294,7 @@ def test_routing_by_target_between_endpoints() -> None:
             deadline = time.monotonic() + 5
             seen_by_gcs = None
             while seen_by_gcs is None and time.monotonic() < deadline:
-                other.mav.heartbeat_send(mav.MAV_TYPE_ROVER, mav.MAV_AUTOPILOT_GENERIC, 0, 0, 4)
+                other.mav.heartbeat_send(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_GENERIC, 0, 0, 4)
                 try:
                     seen_by_gcs = gcs.wait(lambda m: m.get_type() == "HEARTBEAT"
                                            and m.get_srcSystem() == 2, 0.3, "vehicle 2")
@@ -313,20 +327,32 @@ def test_tcp_server_endpoint() -> None:
 def test_no_loop_between_two_gateways() -> None:
     p0, p1, p2 = free_udp_port(), free_udp_port(), free_udp_port()
     a = GatewayRig(endpoints=[f"udpin:127.0.0.1:{p0}", f"udpin:127.0.0.1:{p1}",
-                              f"udpin:127.0.0.1:{p2}"])
-    b = GatewayRig(endpoints=[f"udpout:127.0.0.1:{p1}", f"udpout:127.0.0.1:{p2}"], system=2)
+                              f"udpin:127.0.0.1:{p2}"], telemetry_hz=1.0)
+    b = GatewayRig(endpoints=[f"udpout:127.0.0.1:{p1}", f"udpout:127.0.0.1:{p2}"], system=2,
+                   telemetry_hz=1.0)
     with a, b:
         gcs = a.ground_station(f"udpout:127.0.0.1:{p0}")
         gcs.wait_ready()
         gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2, 5.0,
                  "gateway 2 through gateway 1")
+
+        def rx() -> int:
+            return sum(link.stats.packets_rx for link in a.gw.mav.router.links[1:])
+
+        def sent() -> int:
+            return a.gw.mav.router.sent + b.gw.mav.router.sent
+
+        r0, s0 = rx(), sent()
         time.sleep(2.0)
-        rx = sum(link.stats.packets_rx for link in a.gw.mav.router.links[1:])
+        received, originated = rx() - r0, sent() - s0
         loops = sum(link.stats.loops for link in a.gw.mav.router.links)
         loops += sum(link.stats.loops for link in b.gw.mav.router.links)
     assert loops > 0
-    # without loop breaking every broadcast would circle between the two gateways forever
-    assert rx < 400
+    # Gateway 1 hears, on its two links to gateway 2, what gateway 2 sends (on both) and its
+    # own messages bounced back once each: 2 × what both originate. Without loop breaking
+    # every broadcast would circle between the two gateways as fast as they can forward.
+    assert originated > 10
+    assert received <= 2 * originated + 20
 
 
 def test_sequence_gaps_are_counted(rig: GatewayRig, sock: socket.socket) -> None:

@@ -91,7 +91,7 @@ def test_tlog_is_readable_by_pymavlink(lockstep_runs: list[Path]) -> None:
 
 def _fault_scenario(tmp_path: Path, mode: str) -> Path:
     text = SCENARIO.read_text()
-    text = text.replace("mode: lockstep", f"mode: {mode}")
+    text = text.replace("mode: lockstep", f"mode: {mode}\nplant_timeout_s: 1.0")
     head, _, _ = text.partition("timeline:")
     p = tmp_path / f"fault_{mode}.yaml"
     p.write_text(head + """timeline:

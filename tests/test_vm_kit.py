@@ -182,6 +182,7 @@ def test_init_script_is_valid_sh_and_loads_modules_in_order(tmp_path: Path) -> N
         "hilwork",
         "link add dev vcan0 type vcan",
         "mtu 72",
+        "/proc/sys/net/core/rmem_default",
         "link set up vcan0",
         "chroot $R /bin/sh /run/hilgate/job.sh",
         "mv $J/rc.tmp $J/rc",

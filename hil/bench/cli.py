@@ -1,11 +1,12 @@
-"""``hil bench``: ``jitter``, ``bus``, ``floor``; ``mavlink`` and ``loop`` are hooks.
+"""``hil bench``: ``jitter``, ``bus``, ``floor``, ``mavlink``, ``loop``.
 
 Each bench prints one JSON document and, with ``--out DIR``, writes ``DIR/bench-NAME.json`` and
 ``DIR/bench-NAME.png``. Bad input (impossible rate, missing bus) is one ``error:`` line and exit
 status 2; Ctrl-C still writes what was measured (exit status 130).
 
-``mavlink`` and ``loop`` need the gateway and the MCU nodes: each is served by a module, when
-it exists, exposing ``add_arguments(parser)`` and ``run(args) -> hil.bench.report.BenchResult``.
+``mavlink`` (:mod:`hil.bench.mavbench`) and ``loop`` (:mod:`hil.loop_bench`) need the gateway
+and the MCU nodes: each is served by a module exposing ``add_arguments(parser)`` and
+``run(args) -> hil.bench.report.BenchResult``, imported only when its bench runs.
 """
 
 from __future__ import annotations

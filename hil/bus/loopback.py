@@ -475,7 +475,6 @@ class LoopbackBus(can.BusABC):
         self._id = 0
         self._closed = False
         self._tx_lock = threading.Lock()
-        self._rx_timeout: float | None = None
         hub_path = str(self._dir / "hub.sock")
         self._rx_path = str(self._dir / f"c-{os.getpid()}-{secrets.token_hex(4)}.sock")
         self._rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -506,8 +505,7 @@ class LoopbackBus(can.BusABC):
             if len(reply) < _CTRL.size or reply[0] != _T_WELCOME:
                 raise can.CanInitializationError(f"unexpected hello reply from hilbus hub {name}")
             _, self._id, self.last_seq = _CTRL.unpack_from(reply)
-            self._rx.settimeout(_FOREVER_S)
-            self._rx_timeout = _FOREVER_S
+            self._rx.setblocking(False)  # recv first, wait only when nothing is there
             self._tx.setblocking(False)
         except BaseException:
             self._close_sockets()
@@ -587,27 +585,33 @@ class LoopbackBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._closed:
             raise can.CanOperationError("hilbus bus is shut down")
+        # Non-blocking recv first: a frame already queued costs one system call (a socket
+        # timeout would poll first: two). Waiting uses select(), whose timeout has µs
+        # resolution (poll() and socket timeouts round up to whole ms).
         deadline = None if timeout is None else time.monotonic_ns() + int(timeout * 1e9)
-        left = _FOREVER_S if timeout is None else max(0.0, timeout)
+        rx = self._rx
         while True:
-            if left != self._rx_timeout:  # the socket's poll-then-recv: two syscalls a frame
-                self._rx.settimeout(left)
-                self._rx_timeout = left
             try:
-                data = self._rx.recv(_MAX_DGRAM)
-            except (TimeoutError, BlockingIOError):
+                data = rx.recv(_MAX_DGRAM)
+            except BlockingIOError:
                 if deadline is None:
-                    continue
-                return None, False
+                    left = _FOREVER_S
+                else:
+                    left = (deadline - time.monotonic_ns()) / 1e9
+                    if left <= 0:
+                        return None, False
+                try:
+                    select.select([rx], [], [], left)
+                except (OSError, ValueError) as exc:
+                    raise can.CanOperationError(f"hilbus receive failed: {exc}") from exc
+                continue
             except OSError as exc:
                 raise can.CanOperationError(f"hilbus receive failed: {exc}") from exc
             msg = self._decode(data)
             if msg is not None:
                 return msg, False
-            if deadline is not None:
-                left = max(0.0, (deadline - time.monotonic_ns()) / 1e9)
-                if left == 0.0:
-                    return None, False
+            if deadline is not None and time.monotonic_ns() >= deadline:
+                return None, False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send ``msg`` to every bus on the channel (blocks while the hub is busy).

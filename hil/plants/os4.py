@@ -50,10 +50,10 @@ from hil.protocol.codec import Frame
 
 __all__ = [
     "GYRO_LSB",
+    "SENTINEL",
     "IMUModel",
     "OS4BenchPlant",
     "OS4Params",
-    "SENTINEL",
     "body_rates",
     "euler_to_quat",
     "rotation",
@@ -73,7 +73,7 @@ class OS4Params:
     Ix: float = 7.5e-3  # kg·m² (S)
     Iy: float = 7.5e-3  # kg·m² (S)
     Iz: float = 1.3e-2  # kg·m² (S)
-    l: float = 0.23  # rotor arm, m (S)
+    l: float = 0.23  # rotor arm, m (S)  # noqa: E741 - the paper's symbol
 
     def __post_init__(self) -> None:
         for name in ("Ix", "Iy", "Iz", "l"):
@@ -176,7 +176,7 @@ class OS4BenchPlant(PlantModel):
     ) -> None:
         try:
             self.ap = OS4Params(**dict(airframe or {}))
-            self.mp = MotorParams(**dict(motor or {}))
+            self.mp = MotorParams(**dict(motor or {}))  # type: ignore[arg-type]
         except TypeError as exc:
             raise ConfigError(f"os4_bench: {exc}") from exc
         if len(initial_angles) != 3 or not all(math.isfinite(a) for a in initial_angles):

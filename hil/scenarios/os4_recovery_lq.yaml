@@ -28,5 +28,12 @@ timeline:
   - t: 0.0
     arm: true
 checks:
+  # dlqr closed-loop poles (10 ms): roll/pitch z = 0.95, 0.55 (s ≈ −5.0, −60): ≈ 0.8 s to the
+  # 0.05 rad band from 0.785 rad, plus the rotor lag → 1.0 s; yaw poles 0.943 ± 0.02j
+  # (s ≈ −5.9) but U4 saturates at ≈ 0.05 N·m (drag torque at hover): 2.0 s.
   settle_band_rad: 0.05
-  final_abs_rad: 0.3
+  settle_rp_s: 1.0
+  settle_yaw_s: 2.0
+  overshoot_rp_pct: 15
+  imu_rms_rad: 0.03
+  final_abs_rad: 0.05

@@ -28,5 +28,12 @@ timeline:
   - t: 0.0
     arm: true
 checks:
+  # Roll/pitch PD (U2 = 0.8e − 0.4p): I_x s² + 0.4l s + 0.8l → poles −2.5, −9.8 rad/s: the
+  # slow pole takes ln(0.785/0.05)/2.5 ≈ 1.1 s, 2.0 s with lags; overdamped, overshoot ≤ 10 %.
+  # Yaw PD saturates U4 (≈ 0.05 N·m): it slides on 0.8e = 0.5r, τ = 0.63 s → 1.7 s; 2.5 s.
   settle_band_rad: 0.05
-  final_abs_rad: 0.3
+  settle_rp_s: 2.0
+  settle_yaw_s: 2.5
+  overshoot_rp_pct: 10
+  imu_rms_rad: 0.03
+  final_abs_rad: 0.05

@@ -28,5 +28,14 @@ timeline:
   - t: 0.0
     arm: true
 checks:
+  # Roll/pitch PID (U2 = 0.9e + 0.3∫e − 0.2p, torque l·U2): I_x s³ + 0.2l s² + 0.9l s + 0.3l —
+  # ω_n ≈ 5.3 rad/s, ζ ≈ 0.58 → 4/(ζω_n) ≈ 1.3 s to 2 %; with the rotor lag (τ ≈ 55 ms),
+  # 10 ms sampling and 6 ms IMU delay, 2.0 s into a 0.05 rad band (the IMU's ~0.01 rad error,
+  # the 1-count setpoint limit cycle and cross-coupling from yaw). Overshoot: the integral and
+  # coupling raise the linear 11 % — bound 40 %. Yaw PID (P 0.06, D 0.02: ζ ≈ 0.36, ω_n ≈ 2.1)
+  # needs ≈ 5.3 s: it is not asked to settle in 4.5 s, only to stay below 0.2 rad at the end.
   settle_band_rad: 0.05
-  final_abs_rad: 0.3
+  settle_rp_s: 2.0
+  overshoot_rp_pct: 40
+  imu_rms_rad: 0.03
+  final_abs_rad: 0.2

@@ -2,7 +2,7 @@
 
     hil vm build                 # build (or reuse) the kit; prints its folder
     hil vm run -- CMD [ARG...]   # run CMD in the guest; exits with its status
-    hil vm test [--bench]        # python -m pytest -m vm tests/vm -q, inside the guest
+    hil vm test [--bench]        # the guest tests (tests/vm + the socketcan transport contract)
 
 Also ``python -m hil.vm ...``. Exit status 3 means the guest could not start (reason on stderr).
 """
@@ -23,8 +23,23 @@ from hil.vm.runner import run_in_guest
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: Exit status when the guest cannot be built or started.
 EXIT_VM_ERROR = 3
-#: Guest pytest command of the ``test`` stage (run from the repository root).
-GUEST_TEST_ARGV = ["python", "-m", "pytest", "-p", "no:cacheprovider", "-m", "vm", "tests/vm", "-q"]
+#: Guest pytest command of the ``test`` stage (run from the repository root): the guest-only
+#: tests and the transport contract on ``socketcan:vcan0``, in one run so one summary line
+#: counts them all.
+GUEST_TEST_ARGV = [
+    "python",
+    "-m",
+    "pytest",
+    "-p",
+    "no:cacheprovider",
+    "-q",
+    "-rfEs",
+    "--durations=8",
+    "tests/vm",
+    "tests/test_transport_contract.py::TestTransportContract",
+]
+#: Environment of the ``test`` stage: the contract test runs on vcan0 only.
+GUEST_TEST_ENV = {"HIL_CONTRACT_BUSES": "socketcan:vcan0"}
 #: Benchmark command appended by ``test --bench``.
 GUEST_BENCH_ARGV = ["python", "benchmarks/bench_vcan.py"]
 
@@ -55,14 +70,20 @@ def cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run(argv: list[str], args: argparse.Namespace) -> int:
-    """Run ``argv`` in the guest with live output on stdout; its exit status."""
+def _run(argv: list[str], args: argparse.Namespace, env: dict[str, str] | None = None) -> int:
+    """Run ``argv`` in the guest (``env`` added) with live output on stdout; its exit status."""
     kit = build_kit(_cache(args))
     accel = detect_accel()
     workdir = Path(args.workdir).resolve() if args.workdir else REPO_ROOT
     print(f"hil vm: accel {accel.name} ({accel.reason}); workdir {workdir}", file=sys.stderr)
     res = run_in_guest(
-        argv, workdir=workdir, timeout_s=args.timeout, kit=kit, accel=accel, on_output=_echo
+        argv,
+        workdir=workdir,
+        timeout_s=args.timeout,
+        env=env,
+        kit=kit,
+        accel=accel,
+        on_output=_echo,
     )
     print(
         f"hil vm: guest exit status {res.returncode} after {res.wall_s:.1f} s wall", file=sys.stderr
@@ -92,7 +113,7 @@ def cmd_test(args: argparse.Namespace) -> int:
             "{ echo 'bench_vcan failed'; [ $rc -eq 0 ] && rc=1; }; exit $rc"
         )
         argv = ["/bin/sh", "-c", script]
-    return _run(argv, args)
+    return _run(argv, args, dict(GUEST_TEST_ENV))
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -130,7 +151,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:  # type: igno
     r.add_argument("command", nargs=argparse.REMAINDER, help="-- CMD [ARG...]")
     r.set_defaults(func=cmd_run)
 
-    t = sub.add_parser("test", help="run `pytest -m vm tests/vm` inside the guest")
+    t = sub.add_parser("test", help="run the guest tests (tests/vm, socketcan contract)")
     common(t, 480.0)
     t.add_argument("--bench", action="store_true", help="then run benchmarks/bench_vcan.py")
     t.add_argument("--bench-args", default="--repeat 3", help="arguments for bench_vcan.py")

@@ -51,7 +51,7 @@ PINNED_KERNEL_VERSION = "6.1.194-1"
 FALLBACK_PACKAGE_RE = re.compile(r"^linux-image-(6\.1\.0-\d+-amd64)$")
 
 #: Bumped whenever the kit's layout or the /init script changes, so stale kits are rebuilt.
-KIT_FORMAT = 3
+KIT_FORMAT = 4
 
 #: Modules the guest needs (names as ``modprobe`` spells them); dependencies are added.
 WANTED_MODULES: tuple[str, ...] = (
@@ -73,6 +73,11 @@ TAG_WORK = "hilwork"
 VCAN_MTU = 72
 #: ``net.core.rmem_max`` in the guest (bytes), so receivers may ask for a large SO_RCVBUF.
 GUEST_RMEM_MAX = 16 * 1024 * 1024
+#: ``net.core.rmem_default`` in the guest (bytes): every socket's receive buffer unless it asks
+#: otherwise. python-can's socketcan bus has no SO_RCVBUF option, and the kernel default
+#: (208 KiB, ~270 queued frames) dropped 9-29 % of a burst between processes; 8 MiB holds the
+#: contract test's 3000-frame unread burst (about 1 KiB of skb per queued frame).
+GUEST_RMEM_DEFAULT = 8 * 1024 * 1024
 
 STAMP_NAME = "stamp.json"
 #: Line /init prints on the serial console just before it runs the job (the runner waits for it).
@@ -279,6 +284,7 @@ mount -t 9p -o $O9P,cache=mmap {TAG_WORK} "$R$WORKDIR" || \\
     fail "mount 9p share {TAG_WORK} at $WORKDIR"
 echo {GUEST_RMEM_MAX} > /proc/sys/net/core/rmem_max
 echo {GUEST_RMEM_MAX} > /proc/sys/net/core/wmem_max
+echo {GUEST_RMEM_DEFAULT} > /proc/sys/net/core/rmem_default
 hostname hilgate-guest
 ip link set lo up
 IP="chroot $R /usr/bin/env PATH=/usr/sbin:/usr/bin:/sbin:/bin ip"

@@ -9,6 +9,7 @@ as on the host, and may start as many Python processes as it likes; they meet on
 
 from __future__ import annotations
 
+import logging
 import os
 import shlex
 import shutil
@@ -32,6 +33,8 @@ from hil.vm.kit import (
     detect_accel,
 )
 
+log = logging.getLogger(__name__)
+
 #: Kernel command line: serial console, power off (not reboot) on panic, quiet boot.
 KERNEL_CMDLINE = (
     "console=ttyS0 panic=-1 quiet loglevel=3 mitigations=off tsc=reliable no_timer_check "
@@ -46,6 +49,14 @@ BOOT_TIMEOUT_S = float(os.environ.get("HILGATE_VM_BOOT_TIMEOUT_S", "90"))
 #: Python interpreter names mapped to the host's real interpreter (a pyenv shim is a bash
 #: script: each start would cost a shell plus pyenv's lookup, seconds under emulation).
 PYTHON_NAMES = frozenset({"python", "python3", f"python3.{sys.version_info.minor}"})
+#: Where the job share appears in the guest (bind-mounted by /init).
+GUEST_JOB_DIR = "/run/hilgate"
+#: Matplotlib's cache folder in the kit folder, kept across guest runs: building its font list
+#: takes 60-80 s under TCG, and the guest's /tmp (the default) is empty at each boot.
+MPL_CACHE_NAME = "mplconfig"
+#: Files of matplotlib's cache that are carried over (font list, JSON; paths are host paths,
+#: which the guest sees unchanged).
+MPL_CACHE_GLOB = "fontlist-*.json"
 
 
 @dataclass(frozen=True)
@@ -177,6 +188,51 @@ def render_job(argv: Sequence[str], workdir: Path, env: Mapping[str, str]) -> st
     )
 
 
+def host_mpl_cache() -> Path:
+    """The host's matplotlib cache folder (``$MPLCONFIGDIR`` or ``~/.cache/matplotlib``)."""
+    env = os.environ.get("MPLCONFIGDIR")
+    return Path(env) if env else Path.home() / ".cache" / "matplotlib"
+
+
+def seed_mpl_cache(persistent: Path, jobdir: Path, host_cache: Path | None = None) -> Path:
+    """Fill ``jobdir/mplconfig`` with the kept font list (or the host's); the folder made.
+
+    ``persistent`` is the kit's cache folder; when it has no font list yet, ``host_cache``
+    (default :func:`host_mpl_cache`) is used. Missing or unreadable sources are skipped: the
+    guest then builds the list itself.
+    """
+    dest = jobdir / MPL_CACHE_NAME
+    dest.mkdir(mode=0o755, exist_ok=True)
+    sources = sorted(persistent.glob(MPL_CACHE_GLOB)) if persistent.is_dir() else []
+    if not sources:
+        host = host_mpl_cache() if host_cache is None else host_cache
+        sources = sorted(host.glob(MPL_CACHE_GLOB)) if host.is_dir() else []
+    for src in sources:
+        try:
+            shutil.copy2(src, dest / src.name)
+        except OSError as exc:
+            log.debug("matplotlib cache %s not copied: %s", src, exc)
+    return dest
+
+
+def keep_mpl_cache(jobdir: Path, persistent: Path) -> list[Path]:
+    """Copy font lists the guest wrote into ``persistent`` (kept for the next run); copied."""
+    kept: list[Path] = []
+    for src in sorted((jobdir / MPL_CACHE_NAME).glob(MPL_CACHE_GLOB)):
+        dst = persistent / src.name
+        try:
+            if dst.exists() and dst.read_bytes() == src.read_bytes():
+                continue
+            persistent.mkdir(parents=True, exist_ok=True)
+            tmp = dst.with_suffix(".tmp")
+            shutil.copy2(src, tmp)
+            tmp.replace(dst)
+            kept.append(dst)
+        except OSError as exc:
+            log.debug("matplotlib cache %s not kept: %s", src, exc)
+    return kept
+
+
 def _tail(path: Path, limit: int = 3000) -> str:
     try:
         text = path.read_text(errors="replace")
@@ -212,10 +268,13 @@ def run_in_guest(
     qemu = _qemu_binary()
     mem_mb = int(os.environ.get("HILGATE_VM_MEM_MB", DEFAULT_MEM_MB))
     cpus = int(os.environ.get("HILGATE_VM_CPUS", min(DEFAULT_CPUS, os.cpu_count() or 1)))
-    full_env = guest_env(workdir, env)
+    mpl_env = {"MPLCONFIGDIR": f"{GUEST_JOB_DIR}/{MPL_CACHE_NAME}"}
+    full_env = guest_env(workdir, {**mpl_env, **(env or {})})
+    mpl_keep = kit.root / MPL_CACHE_NAME
     with tempfile.TemporaryDirectory(prefix="hilgate-vm-job-") as job_s:
         jobdir = Path(job_s)
         os.chmod(jobdir, 0o755)
+        seed_mpl_cache(mpl_keep, jobdir)
         (jobdir / "workdir").write_text(str(workdir))
         (jobdir / "job.sh").write_text(render_job(resolve_argv(argv), workdir, full_env))
         console_log = jobdir / "console.log"
@@ -288,6 +347,7 @@ def run_in_guest(
                     proc.wait()
         wall = time.monotonic() - t0
         pump()
+        keep_mpl_cache(jobdir, mpl_keep)
         console = _tail(console_log, 20000)
         rc_file = jobdir / "rc"
         if not rc_file.exists():

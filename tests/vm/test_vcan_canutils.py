@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
+import sys
+import threading
 import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 import pytest
 from vcan_helpers import VCAN, big_rcvbuf, vcan_mtu
+
+if TYPE_CHECKING:
+    from hil.protocol.codec import Frame
 
 pytestmark = pytest.mark.vm
 
@@ -100,3 +109,185 @@ def test_python_can_fd_frame_seen_by_candump_with_filter() -> None:
     assert m.group(1) == VCAN
     assert int(m.group(2), 16) & 0x1, f"BRS flag not set: {line}"  # CANFD_BRS (FDF=4 may be set)
     assert m.group(3) == bytes(range(24)).hex().upper()
+
+
+# ------------------------------------------------- can-utils as an independent peer of our nodes
+
+#: Node ID of the motor module under test and the speed setpoint sent, counts/tick.
+NODE = 1
+SETPOINT_COUNTS = 60
+#: Tick rate of the plant and MCU in this test, Hz (1 kHz real time is beyond TCG's pace).
+RIG_RATE_HZ = 100
+#: Wall time allowed for the plant and MCU processes to start in the guest, seconds.
+START_TIMEOUT_S = 180.0
+CANDUMP_LINE = re.compile(r"\(\d+\.\d+\) (\S+) ([0-9A-F]{3,8})#([0-9A-F]*)")
+
+
+def cansend_frame(msg: can.Message) -> None:
+    """Send ``msg`` with ``cansend`` (the bytes come from the DBC codec, not from here)."""
+    assert not msg.is_extended_id and not msg.is_fd
+    spec = f"{msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()}"
+    subprocess.run([tool("cansend"), VCAN, spec], check=True, timeout=30)
+
+
+def parse_candump(line: str) -> can.Message | None:
+    """A ``candump -L`` line as a python-can message (None for other lines)."""
+    m = CANDUMP_LINE.fullmatch(line.strip())
+    if m is None or m.group(1) != VCAN:
+        return None
+    return can.Message(
+        arbitration_id=int(m.group(2), 16),
+        is_extended_id=len(m.group(2)) > 3,
+        data=bytes.fromhex(m.group(3)),
+    )
+
+
+class Candump:
+    """``candump -L vcan0`` in the background, its frames decoded with the DBC."""
+
+    def __init__(self) -> None:
+        from hil.protocol.codec import Codec, Frame
+
+        self.codec = Codec()
+        self.frame_type = Frame
+        self.proc = subprocess.Popen(
+            [tool("candump"), "-L", VCAN],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.frames: list[Frame] = []
+        self.lines = 0
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            msg = parse_candump(line)
+            if msg is None:
+                continue
+            f = self.codec.decode(msg)
+            with self._lock:
+                self.lines += 1
+                if isinstance(f, self.frame_type):
+                    self.frames.append(f)
+
+    def wait_for(self, what: str, pred: Callable[[Frame], bool], timeout_s: float,
+                 procs: Sequence[subprocess.Popen[bytes]] = ()) -> Frame:
+        """The first frame since the start that satisfies ``pred``; fails after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        while True:
+            with self._lock:
+                new = self.frames[seen:]
+                seen = len(self.frames)
+            for f in new:
+                if pred(f):
+                    return f
+            for p in procs:
+                assert p.poll() is None, f"{p.args!r} exited with {p.returncode}"
+            if time.monotonic() > deadline:
+                with self._lock:
+                    tail = self.frames[-8:]
+                pytest.fail(f"candump saw no {what} within {timeout_s:g} s; last frames {tail}")
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._thread.join(5.0)
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[list[subprocess.Popen[bytes]]]:
+    """Our plant and motor-module MCU as processes on vcan0 (real time); killed afterwards."""
+    bus = f"socketcan:{VCAN}"
+    rate = ["--rate", str(RIG_RATE_HZ)]
+    cmds = {
+        "plant": ["plant", "--model", "os4_motor", "--params",
+                  json.dumps({"node": NODE, "substeps": 4}), "--bus", bus, *rate, "--autostart"],
+        "mcu": ["mcu", "--firmware", "motor_module", "--node", str(NODE), "--bus", bus, *rate,
+                "--store", str(tmp_path / "eeprom.json")],
+    }
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        for name, args in cmds.items():
+            with (tmp_path / f"{name}.log").open("wb") as log:
+                procs.append(subprocess.Popen([sys.executable, "-m", "hil.cli", *args],
+                                              stdout=log, stderr=subprocess.STDOUT))
+        yield procs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(10.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.mark.timeout(START_TIMEOUT_S + 120)
+def test_cansend_arms_mcu_and_sets_setpoint_candump_decodes_status(
+    rig: list[subprocess.Popen[bytes]],
+) -> None:
+    """cansend NODE_CMD arm + MOTOR_SETPOINT; candump shows NODE_STATUS ARMED and MOTOR_TLM."""
+    from firmware_sim.node import AckResult, NodeCommand, NodeState
+    from hil.protocol.codec import Codec
+
+    codec = Codec()
+    dump = Candump()
+    try:
+        dump.wait_for(
+            "NODE_STATUS DISARMED (MCU up)",
+            lambda f: f.name == "NODE_STATUS" and f.node == NODE
+            and f["state"] == NodeState.DISARMED,
+            START_TIMEOUT_S, rig,
+        )
+        dump.wait_for("MOTOR_SPEED (plant up)", lambda f: f.name == "MOTOR_SPEED",
+                      START_TIMEOUT_S, rig)
+        cansend_frame(codec.encode("NODE_CMD", NODE, command=NodeCommand.ARM, seq=41, arg=0))
+        dump.wait_for(
+            "CMD_ACK of ARM",
+            lambda f: f.name == "CMD_ACK" and f["command"] == NodeCommand.ARM and f["seq"] == 41
+            and f["result"] == AckResult.ACCEPTED,
+            30.0, rig,
+        )
+        cansend_frame(codec.encode("MOTOR_SETPOINT", NODE, setpoint=SETPOINT_COUNTS, seq=42,
+                                   ack_req=1))
+        dump.wait_for(
+            "CMD_ACK of the setpoint",
+            lambda f: f.name == "CMD_ACK" and f["command"] == NodeCommand.SETPOINT
+            and f["seq"] == 42 and f["result"] == AckResult.ACCEPTED,
+            30.0, rig,
+        )
+        dump.wait_for(
+            "NODE_STATUS ARMED",
+            lambda f: f.name == "NODE_STATUS" and f.node == NODE
+            and f["state"] == NodeState.ARMED and f["fault"] == 0,
+            30.0, rig,
+        )
+        dump.wait_for(
+            "MOTOR_TLM armed at the setpoint with the motor turning",
+            lambda f: f.name == "MOTOR_TLM" and f.node == NODE
+            and f["setpoint"] == SETPOINT_COUNTS and f["state"] == NodeState.ARMED
+            and f["speed"] > SETPOINT_COUNTS // 2,
+            30.0, rig,
+        )
+    finally:
+        dump.close()
+    assert dump.lines > 0
+
+
+def test_parse_candump_rejects_other_lines() -> None:
+    assert parse_candump("(1.0) vcan0 123#DEAD") is not None
+    assert parse_candump("(1.0) vcan1 123#DEAD") is None
+    assert parse_candump("garbage") is None

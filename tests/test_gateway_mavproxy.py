@@ -1,0 +1,118 @@
+"""A real ground station, MAVProxy, against the gateway: it connects, downloads every parameter
+(over MAVLink FTP, as it does first with ArduPilot), sets one, arms; the change is read back
+from the node over CAN.
+
+Skipped when MAVProxy is not installed (``pip install MAVProxy``).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from gateway.testing import GatewayRig
+
+pytest.importorskip("MAVProxy", reason="MAVProxy not installed: pip install MAVProxy")
+
+pytestmark = pytest.mark.slow
+
+
+class MAVProxy:
+    """MAVProxy as a subprocess, fed commands on stdin, its output read line by line."""
+
+    def __init__(self, master: str, cwd: Path, *extra: str) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "MAVProxy.mavproxy", f"--master={master}", "--no-state",
+             "--default-modules=ftp,param,arm,cmdlong,signing", *extra],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            cwd=cwd, env=env, start_new_session=True,
+        )
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.output: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(line.rstrip())
+
+    def send(self, command: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+
+    def expect(self, text: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise AssertionError(f"MAVProxy never printed {text!r}; output:\n"
+                                     + "\n".join(self.output[-40:]))
+            try:
+                line = self.lines.get(timeout=remaining)
+            except queue.Empty:
+                continue
+            self.output.append(line)
+            if text in line:
+                return line
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)  # our own session: MAVProxy and children
+        self.proc.wait(10)
+
+
+@pytest.fixture
+def rig() -> Iterator[GatewayRig]:
+    with GatewayRig() as r:
+        r.runner.plant_timeout_s = 60.0  # no plant here: keep the node armed for the test
+        yield r
+
+
+def test_mavproxy_fetches_sets_and_arms(rig: GatewayRig, tmp_path: Path) -> None:
+    mp = MAVProxy(f"udpout:127.0.0.1:{rig.port}", tmp_path)
+    try:
+        mp.expect("Detected vehicle 1:1", 30.0)
+        t0 = time.monotonic()
+        mp.expect("Received 10 parameters (ftp)", 20.0)
+        ftp_s = time.monotonic() - t0
+        assert ftp_s < 10.0  # no FTP timeout and fallback involved
+        assert rig.gw.mav.ftp.requests >= 2 and rig.gw.mav.ftp.naks == 0
+        mp.send("param set N1_KP 8.5")
+        deadline = time.monotonic() + 10
+        while rig.runner.node.params.get("KP") != round(8.5 * 1024):
+            assert time.monotonic() < deadline, "\n".join(mp.output[-20:])
+            time.sleep(0.05)
+        mp.send("arm throttle")
+        mp.expect("COMPONENT_ARM_DISARM: ACCEPTED", 10.0)
+        assert rig.runner.node.state == 2  # ARMED
+    finally:
+        mp.close()
+    # read back over CAN, by our own ground station
+    gcs = rig.ground_station()
+    gcs.wait_ready()
+    assert gcs.read_param("N1_KP") == pytest.approx(8.5)
+
+
+def test_mavproxy_param_list_fallback_without_ftp(rig: GatewayRig, tmp_path: Path) -> None:
+    # MAVProxy with its FTP module absent uses PARAM_REQUEST_LIST straight away
+    mp = MAVProxy(f"udpout:127.0.0.1:{rig.port}", tmp_path, "--cmd=module unload ftp")
+    try:
+        mp.expect("Detected vehicle 1:1", 30.0)
+        mp.send("param fetch")
+        mp.expect("Received 10 parameters", 20.0)
+        mp.send("param show N1_SPD_MAX")
+        mp.expect("120", 10.0)
+    finally:
+        mp.close()
+    assert rig.gw.mav.ftp.requests == 0

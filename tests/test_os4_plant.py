@@ -1,0 +1,86 @@
+"""OS4 bench model checks: hover equilibrium, symmetry, gyroscopic coupling sign."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hil.plants.os4 import OS4BenchPlant, body_rates, euler_to_quat, rotation, rotor_inputs
+
+
+def _hover_plant(**kw: object) -> OS4BenchPlant:
+    p = OS4BenchPlant(hold_s=0.0, imu_noise=False, **kw)  # type: ignore[arg-type]
+    p.duty = [282] * 4  # ≈ 3.3 V: the hover speed of the 240 g bench
+    for _ in range(1500):  # rotors up to speed
+        p.advance(1e-3)
+    return p
+
+
+def test_hover_equilibrium_equal_rotors_give_no_torque() -> None:
+    p = _hover_plant()
+    om = p.omega_prop
+    assert om[0] == pytest.approx(137, rel=0.05)  # b·Ω² ≈ m·g/4 for 0.24 kg
+    assert max(om) - min(om) == 0.0
+    assert p.eta == [0.0, 0.0, 0.0] and p.eta_dot == [0.0, 0.0, 0.0]
+    u2, u3, u4, om_r = rotor_inputs(p.mp, om)
+    assert (u2, u3, u4, om_r) == (0.0, 0.0, 0.0, 0.0)
+
+
+def test_symmetric_response_roll_and_pitch_mirror() -> None:
+    a, b = _hover_plant(), _hover_plant()
+    a.duty = [282, 282, 282, 330]  # rotor 4 (+y) faster: positive roll
+    b.duty = [282, 282, 330, 282]  # rotor 3 (−x) faster: positive pitch
+    for _ in range(300):
+        a.advance(1e-3)
+        b.advance(1e-3)
+    assert a.eta[0] > 0.01 and b.eta[1] > 0.01
+    assert a.eta[0] == pytest.approx(b.eta[1], rel=1e-6)  # I_x = I_y: the same response
+    # the unbalanced drag torque of one rotor yaws both the same amount, opposite rotors
+    # spinning the same way: 4 spins +z (drag −z), 3 spins −z (drag +z)
+    assert a.eta[2] == pytest.approx(-b.eta[2], rel=1e-6)
+    assert a.eta[2] < 0 < b.eta[2]
+
+
+def test_gyroscopic_coupling_sign() -> None:
+    """Rotors 2, 4 (spin +z) faster: net rotor momentum +z. A roll rate p then gives
+    τ = −ω × (J_r Ω_r ẑ): +J_r·Ω_r·p about y, a positive pitch acceleration."""
+    p = _hover_plant()
+    p.duty = [250, 330, 250, 330]
+    for _ in range(500):
+        p.advance(1e-3)
+    p.eta, p.eta_dot = [0.0, 0.0, 0.0], [0.5, 0.0, 0.0]
+    om_r = rotor_inputs(p.mp, p.omega_prop)[3]
+    assert om_r > 10
+    d = p.derivative([*p.eta, *p.eta_dot, *p.omega_m, *p.theta_m], [0.0] * 4, False)
+    assert d[4] == pytest.approx(p.mp.J_r * 0.5 * om_r / p.ap.Iy, rel=1e-9)
+    assert d[4] > 0
+    p.eta_dot = [0.0, 0.5, 0.0]  # a pitch rate gives a negative roll acceleration
+    d = p.derivative([*p.eta, *p.eta_dot, *p.omega_m, *p.theta_m], [0.0] * 4, False)
+    assert d[3] == pytest.approx(-p.mp.J_r * 0.5 * om_r / p.ap.Ix, rel=1e-9)
+
+
+def test_kinematics_consistent() -> None:
+    eta = (0.3, -0.4, 1.1)
+    w, x, y, z = euler_to_quat(*eta)
+    r = rotation(*eta)
+    assert r[2, 0] == pytest.approx(2 * (x * z - w * y))
+    assert body_rates((0.0, 0.0, 0.0), (0.1, 0.2, 0.3)) == pytest.approx((0.1, 0.2, 0.3))
+
+
+def test_hold_keeps_the_joint_clamped() -> None:
+    p = OS4BenchPlant(initial_angles=(0.785, 0.785, 0.785), hold_s=0.2, imu_noise=False)
+    p.duty = [600, 100, 100, 600]
+    for _ in range(200):
+        p.advance(1e-3)
+    assert p.eta == [0.785, 0.785, 0.785]
+    p.advance(1e-3)
+    assert p.eta != [0.785, 0.785, 0.785]
+
+
+def test_imu_frames_bad_option_refused() -> None:
+    from hil.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        OS4BenchPlant(imu_fault={"t": 1.0, "kind": "nan"})
+    assert math.isfinite(OS4BenchPlant().imu_frames(0)[0].signals["z"])
