@@ -4,11 +4,14 @@
 #   bash .ci/vm_stage.sh            # from anywhere; uses the repo this script lives in
 #
 # Installs what it needs (apt: qemu-system-x86, busybox-static, can-utils, iproute2, kmod),
-# builds the guest kit (cached in $HILGATE_CACHE or ~/.cache/hilgate/vm), runs
-# `python -m pytest -m vm tests/vm -q` and benchmarks/bench_vcan.py inside the guest, prints the
-# guest's pytest summary last. Fails (non-zero, reason printed) when the guest cannot start, when
-# a guest test fails, or when no guest test passed; it never skips silently.
-# Budget: <= 10 minutes wall on a fresh machine (measured: ~2-3 min).
+# builds the guest kit (cached in $HILGATE_CACHE or ~/.cache/hilgate/vm), runs `hil vm test`
+# inside the guest: one pytest run of tests/vm (python-can and can-utils on vcan0, the
+# os4_motor_step scenario end to end on vcan0 and on a hub, can.log compared) plus the transport
+# contract on socketcan:vcan0, then benchmarks/bench_vcan.py. Prints the guest's counts last as
+# `vm: N passed, N failed, N skipped`. Fails (non-zero, reason printed) when the guest cannot
+# start, when a guest test fails, or when no guest test passed; it never skips silently.
+# Budget: <= 10 minutes wall on a fresh machine (measured here, 2 cores shared with other jobs:
+# guest ~6-7 min, of which the two scenario runs ~4 min).
 set -uo pipefail
 
 STAGE_START=$(date +%s)
@@ -16,7 +19,7 @@ REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 PY="${PYTHON:-python3}"
 # Real interpreter behind a pyenv shim (a shim is a shell script: slow to start in the guest).
 PY="$("$PY" -c 'import sys; print(sys.executable)')"
-GUEST_TIMEOUT_S="${HILGATE_VM_TIMEOUT_S:-480}"
+GUEST_TIMEOUT_S="${HILGATE_VM_TIMEOUT_S:-540}"
 BENCH_ARGS="${HILGATE_VM_BENCH_ARGS:---repeat 3 --frames 10000 --samples 1000}"
 LOG="$(mktemp -t hilgate-vm-stage.XXXXXX.log)"
 
@@ -73,14 +76,16 @@ count() { echo "$summary" | grep -oE "[0-9]+ $1" | grep -oE '^[0-9]+' || echo 0;
 passed=$(count passed)
 failed=$(( $(count failed) + $(count error) ))
 skipped=$(count skipped)
+deselected=$(count deselected)
 echo "vm stage: total wall $(( $(date +%s) - STAGE_START )) s"
 echo "guest pytest: $summary"
+grep -E '^vm-measure:|^(median|bench|throughput|latency)' "$LOG" | sed 's/^/  /' || true
 if [ "$passed" -eq 0 ]; then
     echo "vm stage: FAILED: no guest test passed (is vcan0 up in the guest?)" >&2
     echo "vm: $passed passed, $(( failed > 0 ? failed : 1 )) failed, $skipped skipped"
     exit 1
 fi
-echo "vm: $passed passed, $failed failed, $skipped skipped"
+echo "vm: $passed passed, $failed failed, $skipped skipped, $deselected deselected (reasons above)"
 if [ "$rc" -ne 0 ]; then
     echo "vm stage: FAILED: guest stage exit status $rc" >&2
     exit "$rc"

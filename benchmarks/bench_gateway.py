@@ -30,6 +30,7 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -261,7 +262,7 @@ def bench_route(router: str, rate: float, step_s: float) -> dict[str, Any]:
     return _summary(sent["sent"], rx, rate)
 
 
-def ramp(run: Any, rates: list[float], step_s: float) -> dict[str, Any]:
+def ramp(run: Any, rates: Sequence[float], step_s: float) -> dict[str, Any]:
     steps = []
     best = 0.0
     for rate in rates:
@@ -294,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     have_mavproxy = False
     if not a.no_mavproxy:
         try:
-            import MAVProxy  # noqa: F401
+            import MAVProxy  # type: ignore[import-untyped]  # noqa: F401
 
             have_mavproxy = True
         except ImportError:

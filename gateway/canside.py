@@ -112,10 +112,27 @@ class CanSide:
 
     # --- receiving --------------------------------------------------------------------------
     def poll(self, timeout_s: float = 0.0) -> Frame | None:
-        """Receive one frame (waiting up to ``timeout_s``), dispatch it, and return it."""
+        """Receive one frame (waiting up to ``timeout_s``), dispatch it, and return it (None
+        when nothing came, or what came was not a protocol frame)."""
         msg = self.bus.recv(timeout=timeout_s)
         if msg is None:
             return None
+        return self._receive(msg)
+
+    def drain(self, limit: int = 256) -> int:
+        """Receive and dispatch the frames already waiting (at most ``limit``); returns how
+        many arrived (protocol frames or not)."""
+        n = 0
+        recv = self.bus.recv
+        while n < limit:
+            msg = recv(timeout=0.0)
+            if msg is None:
+                break
+            n += 1
+            self._receive(msg)
+        return n
+
+    def _receive(self, msg: can.Message) -> Frame | None:
         self.frames_rx += 1
         for raw in self.raw_listeners:
             raw(msg)

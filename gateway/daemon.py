@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import json
 import logging
+import select
 import signal
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
@@ -66,13 +68,34 @@ class Gateway:
         self._stop = True
 
     def run(self) -> None:
-        """Serve until :meth:`stop`."""
+        """Serve until :meth:`stop`.
+
+        Each pass drains the CAN side (bounded, so MAVLink is never starved), then MAVLink
+        (bounded per link). When both were idle it waits for either: with ``select`` on the
+        bus's and the links' descriptors when the bus has one (socketcan, hilbus), else
+        blocking up to 0.5 ms on the bus (python-can virtual, remote), so a MAVLink packet
+        waits at most that long.
+        """
+        bus = self.can.bus
+        try:
+            bus_fd: int | None = bus.fileno()
+        except (NotImplementedError, OSError, AttributeError):
+            bus_fd = None
+        if bus_fd is not None and bus_fd < 0:
+            bus_fd = None
         while not self._stop:
-            # Drain the CAN side (bounded, so MAVLink is never starved), then MAVLink.
-            for _ in range(64):
-                if self.can.poll(0.002) is None:
-                    break
-            self.mav.poll()
+            got = self.can.drain(256)
+            handled = self.mav.poll()
+            if got or handled:
+                continue
+            if bus_fd is None:
+                self.can.poll(0.0005)
+                continue
+            fds = [bus_fd, *self.mav.router.fds()]
+            try:
+                select.select(fds, [], [], 0.002)
+            except (OSError, ValueError):  # a link closed under us: next pass reopens
+                time.sleep(0.001)
 
     def close(self) -> None:
         """Close both sides (idempotent)."""
@@ -109,6 +132,7 @@ def main_gateway(
     signed_links: Sequence[int] | None = None,
     allow_unsigned: Sequence[int] | None = None,
     stats: Path | None = None,
+    system: int = 1,
 ) -> int:
     """Entry point of ``hil gateway``; returns the exit code.
 
@@ -117,10 +141,14 @@ def main_gateway(
     :param signed_links: link indexes that are signed (default: all, when a key is given).
     :param allow_unsigned: message IDs accepted unsigned on signed links (default RADIO_STATUS).
     :param stats: write the link and forwarding statistics here (JSON) at exit.
+    :param system: the MAVLink system ID to present (1..255).
     """
+    if not 1 <= system <= 255:
+        raise ConfigError(f"--system must be 1..255, got {system}")
     sign = signing_config(signing_key, signing_passphrase, allow_unsigned)
     gw = Gateway(bus_conn, [mavlink_conn, *extra_mavlink], lockstep=lockstep, tlog=tlog,
-                 expect_nodes=expect_nodes, signing=sign, signed_links=signed_links)
+                 expect_nodes=expect_nodes, signing=sign, signed_links=signed_links,
+                 system=system)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         gw.stop()

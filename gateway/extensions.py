@@ -33,6 +33,18 @@ class GatewayExtension:
     ``self.svc`` is the MAVLink service: ``svc.mav`` sends MAVLink (``svc.mav.attitude_send``),
     ``svc.can`` is the CAN side (``svc.can.send(name, node, **signals)``, ``svc.can.nodes``,
     ``svc.can.param_request``...), ``svc.statustext(severity, text)`` queues a STATUSTEXT.
+
+    Periodic messages: rather than timing them in :meth:`periodic`, register them with
+    ``svc.register_stream(msg_id, sender, default_interval_s)`` (``sender()`` sends one
+    message): ground stations can then change their rate with MAV_CMD_SET_MESSAGE_INTERVAL,
+    read it with MAV_CMD_GET_MESSAGE_INTERVAL, and ask for one with MAV_CMD_REQUEST_MESSAGE
+    (``default_interval_s=math.inf``: sent only on request). SYS_STATUS health: append a
+    callable returning ``(present, enabled, healthy)`` MAV_SYS_STATUS_SENSOR bits to
+    ``svc.sensor_health``.
+
+    :meth:`on_command` receives COMMAND_INT as well, converted to a COMMAND_LONG message
+    (param5/6 = x/y as floats, param7 = z); a retry (``confirmation`` > 0) of a command that
+    was already executed is answered by the core and never reaches an extension.
     """
 
     name = ""

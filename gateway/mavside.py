@@ -343,8 +343,10 @@ class MavlinkService:
         }
 
     # --- the loop body ----------------------------------------------------------------------
-    def poll(self) -> None:
-        """Handle the MAVLink packets waiting (bounded per link), then the periodic duties."""
+    def poll(self) -> int:
+        """Handle the MAVLink packets waiting (bounded per link), then the periodic duties;
+        returns how many packets arrived (handled, forwarded or dropped)."""
+        before = self.router.received
         for link, msg in self.router.poll():
             self.packets_rx += 1
             self._handle(link, msg)
@@ -357,6 +359,7 @@ class MavlinkService:
         self._periodic(now)
         for ext in self.extensions:
             ext.periodic(now)
+        return self.router.received - before
 
     def _handle(self, link: Link, msg: Any) -> None:
         mtype = msg.get_type()

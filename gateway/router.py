@@ -28,6 +28,7 @@ served; what the kernel drops beyond its socket buffer is the OS's count.
 from __future__ import annotations
 
 import logging
+import socket
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -81,18 +82,28 @@ class Link:
     :param component: our component ID.
     :param signing: sign this link (and require signatures on it), or None.
     :param name: a label for logs and statistics (default: the connection string).
+    :param sign_streams: replay-protection state shared with other links (same key).
     """
 
     def __init__(self, conn: str, *, system: int, component: int,
-                 signing: SigningConfig | None = None, name: str = "") -> None:
+                 signing: SigningConfig | None = None, name: str = "",
+                 sign_streams: dict[tuple[int, int, int], int] | None = None) -> None:
         self.name = name or conn
         self.conn_str = conn
+        scheme, _, rest = conn.partition(":")
+        if scheme in ("udpin", "tcpin") and not rest.startswith(("127.", "localhost:")):
+            log.warning("%s: listening beyond loopback, as asked", conn)
         self.conn: Any = connect(conn, system=system, component=component)
         self.mav: Any = self.conn.mav
         self.mav.robust_parsing = True
         self.datagram = conn.startswith(_DATAGRAM_SCHEMES)
+        if self.datagram:  # room for bursts while the loop is busy on the CAN side
+            port = getattr(self.conn, "port", None)
+            if isinstance(port, socket.socket):
+                port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.stats = LinkStats()
-        self.guard = SignatureGuard(self.mav, signing) if signing is not None else None
+        self.guard = (SignatureGuard(self.mav, signing, sign_streams)
+                      if signing is not None else None)
         if self.datagram:
             # hil.mavlink.connect wraps recv to reset the parser per datagram; we do that here
             # with better accounting, so take the raw recv back
@@ -175,13 +186,16 @@ class Router:
         self.tlog = tlog
         self.routes: dict[tuple[int, int], set[int]] = {}
         self.sent = 0  # our own messages sent (each to one or more links)
+        self._sign_streams: dict[bytes, dict[tuple[int, int, int], int]] = {}
+        self.received = 0  # packets received on all links, good or bad
         self._seen: dict[tuple[int, int, int, int, int], tuple[float, int]] = {}
         self._seen_order: deque[tuple[float, tuple[int, int, int, int, int]]] = deque()
 
     def add(self, conn: str, *, signing: SigningConfig | None = None, name: str = "") -> Link:
-        """Open and add an endpoint."""
+        """Open and add an endpoint (links signed with the same key share replay state)."""
+        streams = self._sign_streams.setdefault(signing.key, {}) if signing else None
         link = Link(conn, system=self.system, component=self.component, signing=signing,
-                    name=name)
+                    name=name, sign_streams=streams)
         self.links.append(link)
         return link
 
@@ -222,6 +236,7 @@ class Router:
                     yield link, msg
 
     def _accept(self, idx: int, link: Link, msg: Any, now: float) -> bool:
+        self.received += 1
         st = link.stats
         st.packets_rx += 1
         mtype = msg.get_type()
@@ -277,6 +292,15 @@ class Router:
             t, key = order.popleft()
             if seen.get(key, (None,))[0] == t:
                 del seen[key]
+
+    def fds(self) -> list[int]:
+        """The descriptors to wait on for incoming packets (for ``select``)."""
+        out = []
+        for link in self.links:
+            fd = getattr(link.conn, "fd", None) if link.conn is not None else None
+            if isinstance(fd, int) and fd >= 0:
+                out.append(fd)
+        return out
 
     def stats(self) -> dict[str, dict[str, int]]:
         """Every link's counters (JSON-able), keyed by link name."""

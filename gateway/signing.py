@@ -106,12 +106,16 @@ class SignatureGuard:
 
     :param mav: the link's ``MAVLink`` object (its ``signing`` state is set up here).
     :param config: the key and policy.
+    :param streams: the last timestamp of each stream ``(link_id, system, component)``; pass
+        the same dict to the guards of every link with the same key, so a packet captured on
+        one link can't be replayed on another.
     """
 
-    def __init__(self, mav: Any, config: SigningConfig) -> None:
+    def __init__(self, mav: Any, config: SigningConfig,
+                 streams: dict[tuple[int, int, int], int] | None = None) -> None:
         self.config = config
         self.stats = SigningStats()
-        self._streams: dict[tuple[int, int, int], int] = {}
+        self._streams: dict[tuple[int, int, int], int] = streams if streams is not None else {}
         self._failure: str | None = None
         s = mav.signing
         s.secret_key = config.key

@@ -34,7 +34,7 @@ class GroundStation:
         """Close the link (idempotent)."""
         if self.conn is not None:
             self.conn.close()
-            self.conn = None  # type: ignore[assignment]
+            self.conn = None
 
     def _beat(self) -> None:
         now = time.monotonic()

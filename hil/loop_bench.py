@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
 import json
 import os
 import signal
@@ -57,6 +58,7 @@ __all__ = [
     "EchoMatcher",
     "MatchReport",
     "add_arguments",
+    "match_latency_log",
     "mcu_lateness",
     "run",
 ]
@@ -166,6 +168,36 @@ class EchoMatcher:
         self.report.latency_us.append(latency)
         self.report.answered_ticks.append(k)
         return latency
+
+
+def match_latency_log(path: Path, *, sensor: str = "MOTOR_SPEED",
+                      actuator: str = "MOTOR_PWM", node: int = 1,
+                      modulo: int = SEQ_MODULO) -> MatchReport:
+    """Match a plant's latency log: CSV rows ``dir,frame,node,seq,t_ns`` (``dir`` ``tx`` for a
+    sensor frame sent, ``rx`` for an actuator frame received; ``t_ns`` monotonic ns of the
+    plant process), as the proposed ``hil plant --latency-log FILE`` writes them.
+
+    Sensor frames are numbered in the order they were sent (seq unwrapped from the first).
+
+    :raises ValueError: a row is malformed.
+    """
+    matcher = EchoMatcher(modulo=modulo, window=min(modulo // 2, 4096))
+    k = -1
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            try:
+                direction, frame = row["dir"], row["frame"]
+                n, seq, t_ns = int(row["node"]), int(row["seq"]), int(row["t_ns"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"{path}: bad latency-log row {row}: {exc}") from exc
+            if n != node:
+                continue
+            if direction == "tx" and frame == sensor:
+                k = seq if k < 0 else k + ((seq - k) % modulo or modulo)
+                matcher.sent(k, t_ns)
+            elif direction == "rx" and frame == actuator and k >= 0:
+                matcher.received(seq, t_ns)
+    return matcher.report
 
 
 def mcu_lateness(stats: dict[str, Any]) -> dict[str, Any]:

@@ -13,14 +13,19 @@ from typing import Any
 __all__ = ["connect"]
 
 
-def connect(conn: str, *, system: int, component: int, dialect: str = "common") -> Any:
-    """Open a MAVLink 2 connection (pymavlink connection string, e.g. ``udpin:127.0.0.1:14550``).
+def connect(conn: str, *, system: int, component: int, dialect: str = "common",
+            baud: int = 115200) -> Any:
+    """Open a MAVLink 2 connection (pymavlink connection string, e.g. ``udpin:127.0.0.1:14550``,
+    or a serial device: ``/dev/ttyUSB0`` at ``baud``, or ``/dev/ttyUSB0,57600``).
     """
     os.environ["MAVLINK20"] = "1"
     from pymavlink import mavutil
 
+    if ":" not in conn and "," in conn:  # DEVICE,BAUD as MAVProxy writes it
+        conn, _, b = conn.rpartition(",")
+        baud = int(b)
     c = mavutil.mavlink_connection(conn, source_system=system, source_component=component,
-                                   dialect=dialect)
+                                   dialect=dialect, baud=baud)
     if c.WIRE_PROTOCOL_VERSION != "2.0":  # pragma: no cover - pymavlink contract
         raise RuntimeError("pymavlink did not load a MAVLink 2 dialect")
     if conn.startswith(("udpin:", "udpout:", "udp:")):
@@ -28,20 +33,37 @@ def connect(conn: str, *, system: int, component: int, dialect: str = "common") 
     return c
 
 
+def _buffered_packet_complete(mav: Any) -> bool:
+    """Whether the parser's buffer starts with something it can consume without more bytes:
+    a whole packet, or bytes that are not a packet start (a bad prefix)."""
+    buf, i, n = mav.buf, mav.buf_index, mav.buf_len()
+    magic = buf[i]
+    if magic not in (0xFD, 0xFE):
+        return True
+    if n < 3:
+        return False
+    if magic == 0xFE:
+        return n >= buf[i + 1] + 8
+    return n >= buf[i + 1] + 12 + (13 if buf[i + 2] & 0x01 else 0)
+
+
 def _parse_per_datagram(c: Any) -> None:
     """Make each UDP datagram a fresh start for the parser.
 
     pymavlink's parser keeps an unfinished packet across reads; on a stream that is right, on
     UDP it lets one truncated or garbage datagram swallow the next valid one. A datagram holds
-    whole packets, so what is left over when a new one arrives is garbage: drop it (counted in
-    ``c.partial_drops``) before parsing the new datagram.
+    whole packets: the packets still buffered from the last one are parsed before the socket
+    is read again (a datagram may carry several), and an unfinished packet left at its end is
+    garbage: it is dropped (counted in ``c.partial_drops``) when the next datagram arrives.
     """
     orig = c.recv
     c.partial_drops = 0
 
     def recv(n: int | None = None) -> Any:
-        data = orig() if n is None else orig(n)
         mav = c.mav
+        if mav.buf_len() > 0 and _buffered_packet_complete(mav):
+            return b""  # pymavlink parses its buffer on an empty read
+        data = orig() if n is None else orig(n)
         if data and mav.buf_len() > 0:
             c.partial_drops += 1
             mav.buf = bytearray()

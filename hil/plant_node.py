@@ -73,6 +73,7 @@ class PlantRunner:
         *,
         barrier_timeout_s: float = 5.0,
         record: Path | None = None,
+        latency_log: Path | None = None,
     ) -> None:
         self.model = model
         self.bus = bus
@@ -85,6 +86,8 @@ class PlantRunner:
         self.barrier_waits = 0
         self._stop = False
         self._record_path = record
+        self._latency_path = latency_log
+        self._latency: list[tuple[str, str, int, int, int]] = []  # dir, frame, node, seq, ns
         self._record_file: IO[str] | None = None
         self._writer: csv.writer | None = None  # type: ignore[valid-type]
         self._ctl_id = self.codec.frame_id("SIM_CONTROL", 0)
@@ -109,6 +112,15 @@ class PlantRunner:
     def _send_samples(self) -> None:
         for sf in self.model.sample(self.step):
             self.bus.send(self.codec.encode(sf.name, sf.node, **sf.signals))
+            if self._latency_path is not None and "seq" in sf.signals:
+                self._latency.append(("tx", sf.name, sf.node, sf.signals["seq"],
+                                      time.monotonic_ns()))
+
+    def _apply_timed(self, f: Frame) -> None:
+        """Real time: apply an actuator frame, noting its arrival for the latency log."""
+        if self._latency_path is not None and "seq" in f.signals:
+            self._latency.append(("rx", f.name, f.node, f.signals["seq"], time.monotonic_ns()))
+        self.model.apply(f)
 
     def _record(self) -> None:
         if self._record_path is None:
@@ -207,11 +219,11 @@ class PlantRunner:
             while (rem := pacer.remaining_ns() - pacer.spin_margin_ns) > 0:
                 msg = self.bus.recv(timeout=rem / 1e9)
                 if msg is not None and (f := self._handle(msg)) is not None:
-                    self.model.apply(f)
+                    self._apply_timed(f)
             pacer.wait()
             while (msg := self.bus.recv(timeout=0)) is not None:
                 if (f := self._handle(msg)) is not None:
-                    self.model.apply(f)
+                    self._apply_timed(f)
             self.model.advance(self.period_s)
             self.step += 1
             self._record()
@@ -221,7 +233,13 @@ class PlantRunner:
         self._send_status(SimState.FINISHED)
 
     def close(self) -> None:
-        """Flush the record and shut the bus (idempotent)."""
+        """Flush the record and the latency log, and shut the bus (idempotent)."""
+        if self._latency_path is not None and self._latency:
+            with open(self._latency_path, "w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(["dir", "frame", "node", "seq", "t_ns"])
+                w.writerows(self._latency)
+            self._latency = []
         if self._record_file is not None:
             self._record_file.close()
             self._record_file = None
@@ -237,9 +255,11 @@ def main_plant(
     record: Path | None,
     duration_s: float | None = None,
     autostart: bool = False,
+    latency_log: Path | None = None,
 ) -> int:
     """Entry point of ``hil plant``; returns the exit code."""
-    runner = PlantRunner(model, open_bus(bus_conn), period_s, record=record)
+    runner = PlantRunner(model, open_bus(bus_conn), period_s, record=record,
+                         latency_log=latency_log)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         runner.stop()

@@ -49,14 +49,11 @@ def test_forwarding_both_ways_with_a_node(rig: GatewayRig) -> None:
     req = codec.encode("PARAM_REQ", 1, op=0, index=5, seq=9, value=0)  # SPD_MAX
     data = bytes(req.data).ljust(8, b"\0")
     gcs.conn.mav.can_frame_send(1, 1, 0, len(req.data), req.arbitration_id, data)
-    resp = None
-    for m in frames(gcs, 3.0, 50):
-        if m.get_type() == "CAN_FRAME" and m.id == codec.frame_id("PARAM_RESP", 1):
-            f = codec.decode(can.Message(arbitration_id=m.id, data=bytes(m.data[:m.len]),
-                                         is_extended_id=False))
-            assert isinstance(f, Frame)
-            resp = f
-            break
+    m = gcs.wait(lambda m: m.get_type() == "CAN_FRAME"
+                 and m.id == codec.frame_id("PARAM_RESP", 1), 3.0, "PARAM_RESP as CAN_FRAME")
+    resp = codec.decode(can.Message(arbitration_id=m.id, data=bytes(m.data[:m.len]),
+                                    is_extended_id=False))
+    assert isinstance(resp, Frame)
     assert resp is not None and resp["index"] == 5 and resp["value"] == 120
     assert m.bus == 0 and (m.target_system, m.target_component) == (255, 190)
     assert rig.gw.mav.forwarder.to_bus == 1
@@ -105,6 +102,9 @@ def test_canfd_frames_to_the_bus(rig: GatewayRig) -> None:
             if m is not None and m.arbitration_id == 0x1ABCDE:
                 got = m
         assert got is not None and got.is_fd and got.is_extended_id and bytes(got.data) == payload
+        deadline = time.monotonic() + 3
+        while rig.gw.mav.forwarder.refused == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert rig.gw.mav.forwarder.refused == 1
     finally:
         listener.shutdown()
@@ -146,7 +146,7 @@ def test_queue_is_bounded_and_drops_are_counted() -> None:
 def test_mavcan_driver_talks_to_a_node_through_the_gateway(rig: GatewayRig) -> None:
     mavcan = pytest.importorskip("dronecan.driver.mavcan",
                                  reason="pip install dronecan for the mavcan client test")
-    from dronecan.driver.common import CANFrame
+    from dronecan.driver.common import CANFrame  # type: ignore[import-untyped]
 
     drv = mavcan.MAVCAN(f"udpout:127.0.0.1:{rig.port}", bus_number=1)
     try:

@@ -3,6 +3,7 @@ between two gateways, link statistics and the .tlog (read by pymavlink's mavlogd
 
 from __future__ import annotations
 
+import contextlib
 import random
 import shutil
 import socket
@@ -19,7 +20,6 @@ from pymavlink.dialects.v20 import common as mav
 
 from gateway.signing import SigningConfig, key_from_passphrase, signing_timestamp_now
 from gateway.testing import GatewayRig, free_udp_port
-from hil.gcs import GroundStation
 from hil.mavlink import connect
 
 KEY = key_from_passphrase("hilgate test key")
@@ -283,6 +283,45 @@ def test_per_link_signing_leaves_other_links_open() -> None:
         assert rig.gw.mav.router.links[1].guard is None
 
 
+def test_a_packet_signed_for_one_link_cannot_be_replayed_on_another(sock: socket.socket
+                                                                    ) -> None:
+    p0, p1 = free_udp_port(), free_udp_port()
+    with GatewayRig(endpoints=[f"udpin:127.0.0.1:{p0}", f"udpin:127.0.0.1:{p1}"],
+                    signing=SigningConfig(KEY)) as rig:
+        genuine = arm_packet(encoder(system=254, key=KEY))
+        sock.sendto(genuine, ("127.0.0.1", p0))
+        settle(lambda: rig.gw.mav.commands_executed == 1)
+        time.sleep(rig.gw.mav.router.dedupe_window_s + 0.1)  # not caught as a loop
+        sock.sendto(genuine, ("127.0.0.1", p1))
+        g1 = rig.gw.mav.router.links[1].guard
+        assert g1 is not None
+        settle(lambda: g1.stats.replayed == 1)
+        assert g1.stats.replayed == 1 and rig.gw.mav.commands_executed == 1
+
+
+def test_keys_from_file_or_passphrase(tmp_path: Path) -> None:
+    import hashlib
+
+    from gateway.daemon import signing_config
+    from gateway.signing import load_key
+    from hil.errors import ConfigError
+
+    # the derivation MAVProxy's "signing setup" and DroneCAN's mavcan use
+    assert key_from_passphrase("abc") == hashlib.sha256(b"abc").digest()
+    raw, hexf, bad = tmp_path / "k.bin", tmp_path / "k.hex", tmp_path / "bad"
+    raw.write_bytes(KEY)
+    hexf.write_text(KEY.hex() + "\n")
+    bad.write_text("not a key")
+    assert load_key(raw) == KEY and load_key(hexf) == KEY
+    with pytest.raises(ConfigError):
+        load_key(bad)
+    with pytest.raises(ConfigError):
+        signing_config(raw, "also a passphrase")
+    cfg = signing_config(passphrase="hilgate test key", allow_unsigned=[109, 0])
+    assert cfg is not None and cfg.key == KEY and cfg.allow_unsigned == {109, 0}
+    assert signing_config() is None
+
+
 # --- routing --------------------------------------------------------------------------------
 def test_routing_by_target_between_endpoints() -> None:
     p0, p1 = free_udp_port(), free_udp_port()
@@ -294,12 +333,11 @@ def test_routing_by_target_between_endpoints() -> None:
             deadline = time.monotonic() + 5
             seen_by_gcs = None
             while seen_by_gcs is None and time.monotonic() < deadline:
-                other.mav.heartbeat_send(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_GENERIC, 0, 0, 4)
-                try:
+                other.mav.heartbeat_send(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_GENERIC,
+                                         0, 0, 4)
+                with contextlib.suppress(TimeoutError):
                     seen_by_gcs = gcs.wait(lambda m: m.get_type() == "HEARTBEAT"
                                            and m.get_srcSystem() == 2, 0.3, "vehicle 2")
-                except TimeoutError:
-                    pass
             assert seen_by_gcs is not None  # broadcast forwarded link 1 → link 0
             gcs.conn.mav.command_long_send(2, 1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0,
                                            0)
@@ -322,6 +360,38 @@ def test_tcp_server_endpoint() -> None:
         gcs = rig.ground_station(f"tcp:127.0.0.1:{port}")
         gcs.wait_ready()
         assert gcs.fetch_params()["N1_SPD_MAX"] == 120
+
+
+def test_serial_endpoint_on_a_pty() -> None:
+    import os
+
+    master, slave = os.openpty()
+    try:
+        with GatewayRig(endpoints=[f"{os.ttyname(slave)},115200"]) as rig:
+            assert not rig.gw.mav.router.links[0].datagram
+            enc = encoder()
+            parser = mav.MAVLink(None)
+            got = None
+            deadline = time.monotonic() + 5
+            os.set_blocking(master, False)
+            next_ask = 0.0
+            while got is None and time.monotonic() < deadline:
+                if time.monotonic() >= next_ask:  # until the node's parameters are loaded
+                    next_ask = time.monotonic() + 0.5
+                    os.write(master, pack(enc, enc.param_request_read_encode(
+                        1, 1, b"N1_SPD_MAX", -1)))
+                try:
+                    data = os.read(master, 4096)
+                except BlockingIOError:
+                    time.sleep(0.01)
+                    continue
+                for m in parser.parse_buffer(data) or []:
+                    if m.get_type() == "PARAM_VALUE" and m.param_id == "N1_SPD_MAX":
+                        got = m
+            assert got is not None and got.param_value == 120
+    finally:
+        os.close(master)
+        os.close(slave)
 
 
 def test_no_loop_between_two_gateways() -> None:
@@ -378,3 +448,62 @@ def test_tlog_is_read_by_mavlogdump(tmp_path: Path) -> None:
     assert "COMMAND_ACK" in out and "COMMAND_LONG" in out and "HEARTBEAT" in out
     # timestamps are the 8-byte µs since the epoch: mavlogdump prints today's date
     assert time.strftime("%Y-%m-%d") in out
+
+
+def test_ground_station_parses_every_packet_of_a_datagram(sock: socket.socket) -> None:
+    port = free_udp_port()
+    conn = connect(f"udpin:127.0.0.1:{port}", system=255, component=190)
+    try:
+        enc = encoder(system=9, component=1)
+        two = b"".join(pack(enc, enc.heartbeat_encode(6, 8, 0, 0, 4)) for _ in range(2))
+        one = pack(enc, enc.heartbeat_encode(6, 8, 0, 0, 4))
+        sock.sendto(two, ("127.0.0.1", port))
+        sock.sendto(one[:-3], ("127.0.0.1", port))  # truncated: garbage
+        sock.sendto(one, ("127.0.0.1", port))
+        got = []
+        deadline = time.monotonic() + 3
+        while len(got) < 3 and time.monotonic() < deadline:
+            m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)
+            if m is not None:
+                got.append(m.get_seq())
+        assert got == [0, 1, 2] and conn.partial_drops == 1
+    finally:
+        conn.close()
+
+
+def test_main_gateway_serves_extra_endpoints_and_writes_stats(tmp_path: Path) -> None:
+    import json
+    import signal as sig
+
+    p0, p1 = free_udp_port(), free_udp_port()
+    stats = tmp_path / "stats.json"
+    code = ("import sys; from pathlib import Path; from gateway.daemon import main_gateway; "
+            f"sys.exit(main_gateway('virtual:main-gw', 'udpin:127.0.0.1:{p0}', "
+            f"extra_mavlink=['udpin:127.0.0.1:{p1}'], signing_passphrase='pw', "
+            f"signed_links=[1], stats=Path({str(stats)!r}), system=7))")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("gateway:") and "(signed)" in line
+        gcs_conn = connect(f"udpout:127.0.0.1:{p0}", system=255, component=190)
+        try:
+            hb = None
+            deadline = time.monotonic() + 5
+            while hb is None and time.monotonic() < deadline:
+                gcs_conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+                hb = gcs_conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            assert hb is not None and hb.get_srcSystem() == 7
+        finally:
+            gcs_conn.close()
+    finally:
+        proc.send_signal(sig.SIGTERM)
+        proc.wait(10)
+    assert proc.returncode == 0
+    data = json.loads(stats.read_text())
+    links = data["links"]
+    assert set(links) == {f"udpin:127.0.0.1:{p0}", f"udpin:127.0.0.1:{p1}"}
+    assert links[f"udpin:127.0.0.1:{p0}"]["packets_rx"] >= 1
+    assert "sig_forged" in links[f"udpin:127.0.0.1:{p1}"]

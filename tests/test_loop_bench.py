@@ -136,3 +136,23 @@ def test_event_mode_run_against_a_real_mcu_process(tmp_path: Path) -> None:
     assert c["repeats"] == 0 and c["unknown"] == 0  # event mode: one answer per sample
     assert doc["summary"]["latency"]["count"] == c["answered"]
     assert (tmp_path / "bench-loop.png").exists()
+
+
+def test_plant_latency_log_is_matched(tmp_path: Path) -> None:
+    log = tmp_path / "lat.csv"
+    rows = ["dir,frame,node,seq,t_ns",
+            "tx,MOTOR_SPEED,1,65534,1000000",
+            "rx,MOTOR_PWM,1,65534,1300000",
+            "tx,MOTOR_SPEED,1,65535,2000000",
+            "tx,MOTOR_SPEED,2,7,2000000",   # another node: ignored
+            "tx,MOTOR_SPEED,1,0,3000000",     # the 16-bit seq wrapped: sample 65536
+            "rx,MOTOR_PWM,1,0,3150000",
+            "rx,MOTOR_PWM,1,0,4100000"]       # the same sample answered again
+    log.write_text("\n".join(rows) + "\n")
+    rep = lb.match_latency_log(log)
+    assert rep.latency_us == [300.0, 150.0]
+    assert rep.answered_ticks == [65534, 65536]
+    assert (rep.sent, rep.unanswered, rep.repeats) == (3, 1, 1)
+    log.write_text("dir,frame,node,seq,t_ns\ntx,MOTOR_SPEED,1,x,5\n")
+    with pytest.raises(ValueError, match="bad latency-log row"):
+        lb.match_latency_log(log)

@@ -61,3 +61,33 @@ def test_missing_actuator_frame_times_out() -> None:
     finally:
         runner.close()
         me.shutdown()
+
+
+def test_realtime_latency_log_matches_sensor_to_actuator(tmp_path: object) -> None:
+    """Real time, in-process: the plant logs each MOTOR_SPEED it sends and each MOTOR_PWM that
+    comes back (one monotonic clock); the loop bench's matcher pairs them by seq."""
+    from pathlib import Path
+
+    from firmware_sim.runner import NodeRunner, make_node
+    from hil.loop_bench import match_latency_log
+
+    path = Path(str(tmp_path)) / "lat.csv"
+    chan = f"virtual:plant-{uuid.uuid4().hex[:8]}"
+    node = make_node("motor_module", 1)
+    nr = NodeRunner(node, open_bus(chan))
+    runner = PlantRunner(OS4MotorPlant(), open_bus(chan), 2e-3, latency_log=path)
+    tn = threading.Thread(target=nr.run_realtime, kwargs={"duration_s": 0.6}, daemon=True)
+    tn.start()
+    try:
+        runner.run_realtime(0.5, autostart=True)
+    finally:
+        runner.close()
+        tn.join(3.0)
+        nr.close()
+    rows = path.read_text().splitlines()
+    assert rows[0] == "dir,frame,node,seq,t_ns"
+    assert any(r.startswith("tx,MOTOR_SPEED,1,") for r in rows)
+    assert any(r.startswith("rx,MOTOR_PWM,1,") for r in rows)
+    report = match_latency_log(path)
+    assert report.sent > 100 and report.answered > 0 and report.unknown == 0
+    assert len(report.latency_us) == report.answered

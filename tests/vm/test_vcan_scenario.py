@@ -1,10 +1,12 @@
 """The foundation scenario end to end over vcan0 (guest only): 4 processes on real SocketCAN.
 
 ``hil run`` starts the plant, the motor-module MCU and the gateway as processes and acts as the
-ground station over MAVLink. It runs three times in the guest: with the default ``--bus auto``
-(which must pick ``socketcan:vcan0`` by itself), with ``--bus socketcan:vcan0`` given, and on a
-hilbus hub (``--bus hub``). Lockstep makes a run a function of its inputs only, so the three
-CAN logs must be bit-identical: the transports may differ in speed, never in what they carry.
+ground station over MAVLink. It runs twice in the guest: with the default ``--bus auto`` (which
+must pick ``socketcan:vcan0`` by itself) and on a hilbus hub (``--bus hub``). Lockstep makes a
+run a function of its inputs only, so the two CAN logs must be bit-identical: the transports may
+differ in speed, never in what they carry. An explicit ``--bus socketcan:vcan0`` resolves to the
+same connection string (checked without a third 100 s run; the can-utils test starts the plant
+and MCU with it).
 
 The shipped scenario simulates 3 s; under QEMU TCG a run is dominated by process start-up, so a
 shorter variant with the same structure (read, set, arm, three speed steps, same checks) is
@@ -121,10 +123,16 @@ def test_default_bus_auto_picks_vcan0_and_passes(runs: Runs) -> None:
     assert m["run"]["sources"]["bus"] != "command line"
 
 
-@pytest.mark.timeout(RUN_TIMEOUT_S + 30)
-def test_explicit_socketcan_vcan0_passes(runs: Runs) -> None:
-    m = check_run(runs.get(f"socketcan:{VCAN}"), f"socketcan:{VCAN}")
-    assert m["run"]["sources"]["bus"] == "command line"
+def test_explicit_and_auto_bus_resolve_to_vcan0(runs: Runs) -> None:
+    from hil.orchestrator import default_bus
+    from hil.scenario import load_scenario, resolve_settings
+
+    sc = load_scenario(runs.scenario)
+    explicit = resolve_settings(sc, cli={"mode": None, "bus": f"socketcan:{VCAN}",
+                                         "mavlink": None}, env={})
+    auto = resolve_settings(sc, cli={"mode": None, "bus": None, "mavlink": None}, env={})
+    assert explicit.bus == f"socketcan:{VCAN}" and explicit.sources["bus"] == "command line"
+    assert auto.bus == "auto" and default_bus() == f"socketcan:{VCAN}"
 
 
 @pytest.mark.timeout(RUN_TIMEOUT_S + 30)
@@ -132,12 +140,12 @@ def test_hilbus_hub_in_guest_passes(runs: Runs) -> None:
     check_run(runs.get("hub"), "hilbus:")
 
 
-@pytest.mark.timeout(3 * RUN_TIMEOUT_S + 30)
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S + 30)
 def test_can_logs_bit_identical_across_transports(
     runs: Runs, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Lockstep determinism: vcan0 (auto and explicit) and the hub carry the same frames."""
-    got = {arg or "auto": runs.get(arg) for arg in ("", f"socketcan:{VCAN}", "hub")}
+    """Lockstep determinism: vcan0 (picked by auto) and the hub carry the same frames."""
+    got = {arg or "auto": runs.get(arg) for arg in ("", "hub")}
     for run in got.values():
         assert run.returncode == 0, run.output
     logs = {name: (run.out / "can.log").read_bytes() for name, run in got.items()}
