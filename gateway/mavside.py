@@ -70,7 +70,7 @@ from gateway.ftp import FtpServer, pack_params
 from gateway.router import Link, Router
 from gateway.signing import SigningConfig
 from gateway.tlog import TlogWriter
-from hil.errors import PeerTimeoutError
+from hil.errors import ConfigError, PeerTimeoutError
 
 __all__ = ["MavlinkService", "Stream", "TlogWriter"]
 
@@ -177,6 +177,8 @@ class MavlinkService:
         system: int = 1,
     ) -> None:
         conns = [conn] if isinstance(conn, str) else list(conn)
+        if not conns:
+            raise ConfigError("the gateway needs at least one MAVLink endpoint")
         self._tlog = TlogWriter(tlog) if tlog else None
         self.router = Router(system=system, component=mav.MAV_COMP_ID_AUTOPILOT1,
                              tlog=self._tlog)

@@ -33,7 +33,7 @@ from hil.errors import ConfigError, HilError, PeerTimeoutError, ProcessError
 from hil.gcs import GroundStation
 from hil.outputs import LoggedFrame, write_can_log, write_json
 from hil.plant_node import FREE_RUN, SimCommand, SimState
-from hil.procs import ProcessGroup
+from hil.procs import ProcessGroup, start_timeout_s
 from hil.protocol.codec import Codec
 from hil.scenario import RunSettings, Scenario, Step
 
@@ -209,11 +209,11 @@ class Rig:
         self.procs.start("gateway", ["gateway", "--bus", bus, "--mavlink", mav, *mode,
                                      "--tlog", str(out / "gateway.tlog"), "--expect-nodes",
                                      str(len(sc.nodes))], out / "gateway.log")
-        self.procs.wait_output("gateway", "gateway:", 60.0)
-        self.procs.wait_output("plant", "plant ", 60.0)
+        self.procs.wait_output("gateway", "gateway:")
+        self.procs.wait_output("plant", "plant ")
         if with_gcs:
             self.gcs = GroundStation(gcs_side(mav))
-            deadline = time.monotonic() + 30.0
+            deadline = time.monotonic() + start_timeout_s()
             while True:
                 self.procs.check()
                 try:

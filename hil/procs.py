@@ -16,7 +16,13 @@ from types import TracebackType
 
 from hil.errors import ProcessError
 
-__all__ = ["ManagedProcess", "ProcessGroup"]
+__all__ = ["ManagedProcess", "ProcessGroup", "start_timeout_s"]
+
+
+def start_timeout_s() -> float:
+    """Longest wait for a child to come up, s: ``$HIL_START_TIMEOUT_S``, 60 by default (a
+    software-emulated guest needs minutes to start Python)."""
+    return float(os.environ.get("HIL_START_TIMEOUT_S", "60"))
 
 
 class ManagedProcess:
@@ -116,12 +122,13 @@ class ProcessGroup:
             codes[p.role] = p.stop(timeout_s)
         return codes
 
-    def wait_output(self, role: str, text: str, timeout_s: float = 15.0) -> None:
-        """Wait until ``role``'s log contains ``text``.
+    def wait_output(self, role: str, text: str, timeout_s: float | None = None) -> None:
+        """Wait until ``role``'s log contains ``text`` (default wait :func:`start_timeout_s`).
 
         :raises ProcessError: the child died or the text did not appear in time.
         """
         p = self.by_role(role)
+        timeout_s = start_timeout_s() if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if text in p.log_tail(200):

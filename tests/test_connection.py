@@ -49,3 +49,8 @@ def test_open_virtual_round_trip() -> None:
 def test_open_failure_is_bus_error() -> None:
     with pytest.raises(BusError, match="cannot open bus"):
         open_bus("socketcan:hil_no_such_if0")
+
+
+def test_rcvbuf_is_refused_on_non_socket_buses() -> None:
+    with pytest.raises(ConfigError, match="rcvbuf"):
+        open_bus("virtual:rcv-test?rcvbuf=1048576")

@@ -130,7 +130,10 @@ def transport(server: tuple[str, Any]) -> Iterator[Transport]:
         t = Transport(name, lambda own: open_bus(conn, receive_own_messages=own), conn)
     else:
         conn = f"socketcan:{srv}?fd=true"
-        t = Transport(name, lambda own: open_bus(conn, receive_own_messages=own), conn)
+        t = Transport(name, lambda own: open_bus(conn, receive_own_messages=own), conn,
+                      total_order=not str(srv).startswith("vcan"),
+                      order_reason="vcan delivers each frame in the sending CPU's context: "
+                                   "senders on two CPUs reach receivers in different orders")
     try:
         yield t
     finally:

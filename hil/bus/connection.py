@@ -11,11 +11,14 @@ A connection string is ``SCHEME:CHANNEL[?key=value&...]``:
 ==========================  ================================================================
 
 Query options are passed to ``can.Bus`` as keyword arguments; integers and booleans are
-converted (``?bitrate=500000&fd=true``).
+converted (``?bitrate=500000&fd=true``). One option is hilgate's own: ``rcvbuf=BYTES`` sets the
+socket receive buffer of a SocketCAN bus (python-can has no option for it, and the kernel
+default drops frames in bursts: 10-19 % of a 10,000-frame burst measured in a guest).
 """
 
 from __future__ import annotations
 
+import socket
 import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,6 +29,8 @@ import can
 from hil.errors import BusError, ConfigError
 
 __all__ = ["BusSpec", "open_bus", "parse_connection"]
+
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
 
 @dataclass(frozen=True)
@@ -115,7 +120,22 @@ def open_bus(conn: str | BusSpec, **kwargs: Any) -> can.BusABC:
     """
     spec = conn if isinstance(conn, BusSpec) else parse_connection(conn)
     options = {**spec.options, **kwargs}
+    rcvbuf = options.pop("rcvbuf", None)
     try:
-        return can.Bus(interface=spec.interface, channel=spec.channel, **options)
+        bus = can.Bus(interface=spec.interface, channel=spec.channel, **options)
     except (can.CanError, OSError, ImportError, ValueError) as exc:
         raise BusError(f"cannot open bus {spec}: {exc}") from exc
+    if rcvbuf is not None:
+        _set_rcvbuf(bus, int(rcvbuf), spec)
+    return bus
+
+
+def _set_rcvbuf(bus: can.BusABC, size: int, spec: BusSpec) -> None:
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        bus.shutdown()
+        raise ConfigError(f"{spec}: rcvbuf applies to socket-based buses (socketcan) only")
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, size)  # root: past rmem_max
+    except PermissionError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)

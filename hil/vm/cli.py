@@ -43,12 +43,9 @@ GUEST_TEST_ARGV = [
 #: receivers in different orders (seen: index 386 of 800 differed; with one vCPU it passed 3/3).
 #: Real CAN hardware serializes reception; the contract should mark socketcan on vcan as
 #: ``total_order=False`` (change requested from the lead), then this list empties.
-GUEST_DESELECT: dict[str, str] = {
-    "tests/test_transport_contract.py::TestTransportContract::"
-    "test_global_order_identical_at_two_receivers[socketcan:vcan0]": (
-        "vcan on an SMP guest has no total order across receivers (per-CPU delivery)"
-    ),
-}
+#: Tests left out of the guest run, with the reason (printed and counted by the stage).
+#: Empty: vcan's lack of a global order across CPUs is now a reasoned skip in the contract.
+GUEST_DESELECT: dict[str, str] = {}
 #: Environment of the ``test`` stage: the contract test runs on vcan0 only.
 GUEST_TEST_ENV = {"HIL_CONTRACT_BUSES": "socketcan:vcan0"}
 #: Benchmark command appended by ``test --bench``.
