@@ -1,8 +1,10 @@
 """Gateway throughput and latency, against MAVProxy on the same traffic (JSON on stdout).
 
-Two measurements, each a ramp of offered rates (``--rates``, messages or frames per second,
-``--step-s`` seconds each); a step is *lossless* when every message arrived. Reported per step:
-sent, received, lost, latency p50/p99/max (µs, monotonic clock, sender to receiver).
+Two measurements, each a ramp of offered rates (messages or frames per second, ``--step-s``
+seconds each); a step is *lossless* when every message arrived, and a rate is *sustained* when
+it and every lower step were lossless with a median latency under 5 ms. Reported per step:
+sent, received, lost, latency p50/p99/max (µs, monotonic clock, sender to receiver; every 16th
+message of the route test carries a time stamp).
 
 * ``bridge``: CAN frames put on the gateway's bus (python-can virtual bus, a producer thread in
   the gateway process) at the offered rate, forwarded as CAN_FRAME (MAV_CMD_CAN_FORWARD) to a
@@ -61,6 +63,27 @@ def _pct(xs: list[int], q: float) -> int:
     return xs[min(len(xs) - 1, int(q * len(xs)))]
 
 
+def _can_frames(data: bytes) -> list[tuple[int, int]]:
+    """(counter, send µs) of every CAN_FRAME (msg ID 386) in a datagram, read straight from
+    the MAVLink 2 bytes (pymavlink's parser would make the receiver the bottleneck). Payload
+    order: id u32, target_system, target_component, bus, len, data[8]; MAVLink 2 drops
+    trailing zero bytes, so the payload is zero-padded back."""
+    out = []
+    i, n = 0, len(data)
+    while i + 12 <= n:
+        if data[i] != 0xFD:
+            i += 1
+            continue
+        plen = data[i + 1]
+        total = plen + 12 + (13 if data[i + 2] & 1 else 0)
+        msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+        if msgid == 386:
+            payload = data[i + 10:i + 10 + plen].ljust(16, b"\0")
+            out.append(_PAYLOAD.unpack(payload[8:16]))
+        i += total
+    return out
+
+
 # --- the receiver (own process) -------------------------------------------------------------
 def receiver(port: int, peer: tuple[str, int] | None, forward_cmd: bool, duration_s: float,
              result: Any) -> None:
@@ -73,8 +96,6 @@ def receiver(port: int, peer: tuple[str, int] | None, forward_cmd: bool, duratio
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     sock.bind(("127.0.0.1", port))
     sock.settimeout(0.05)
-    parser = mav.MAVLink(None, srcSystem=RX_SYSTEM, srcComponent=mav.MAV_COMP_ID_MAVCAN)
-    parser.robust_parsing = True
     enc = mav.MAVLink(None, srcSystem=RX_SYSTEM, srcComponent=mav.MAV_COMP_ID_MAVCAN)
     seen: set[int] = set()
     lat: list[int] = []
@@ -94,44 +115,54 @@ def receiver(port: int, peer: tuple[str, int] | None, forward_cmd: bool, duratio
         except TimeoutError:
             continue
         now = _now_us()
-        for m in parser.parse_buffer(data) or []:
-            if m.get_type() != "CAN_FRAME":
-                continue
-            counter, sent_us = _PAYLOAD.unpack(bytes(m.data[:8]))
+        for counter, sent_us in _can_frames(data):
             if counter in seen:
                 dup += 1
                 continue
             seen.add(counter)
-            lat.append((now - sent_us) & 0xFFFFFFFF)
+            if sent_us:
+                lat.append((now - sent_us) & 0xFFFFFFFF)
     result.put({"seen": sorted(seen), "lat": lat, "dup": dup})
 
 
 # --- the MAVLink sender (own process) -------------------------------------------------------
 def sender(dest: tuple[str, int], rate: float, duration_s: float, start_at: float,
            result: Any) -> None:
-    """Send CAN_FRAME messages to ``dest`` at ``rate``/s (batched per ms), counter from 0."""
+    """Send CAN_FRAME messages to ``dest`` at ``rate``/s (batched per 0.5 ms), counter from 0.
+
+    Packing (pure-Python CRC) would cap the sender below the routers' rates, so the messages
+    are packed before ``start_at``; every 16th carries its send time (packed when sent) for the
+    latency figures, the others a zero time."""
     os.environ["MAVLINK20"] = "1"
     from pymavlink.dialects.v20 import common as mav
 
     enc = mav.MAVLink(None, srcSystem=200, srcComponent=mav.MAV_COMP_ID_MAVCAN)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
     hb = enc.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 4)
     sock.sendto(hb.pack(enc), dest)
+    n_total = int(rate * duration_s)
+
+    def packet(i: int, t_us: int) -> bytes:
+        enc.seq = i % 256
+        m = enc.can_frame_encode(RX_SYSTEM, 0, 0, 8, 0x123456 | EFF, _PAYLOAD.pack(i, t_us))
+        buf: bytes = m.pack(enc)
+        return buf
+
+    pre = [b"" if i % 16 == 0 else packet(i, 0) for i in range(n_total)]
+    late = time.monotonic() > start_at
     while time.monotonic() < start_at:
         time.sleep(0.001)
-    n_total = int(rate * duration_s)
     t0 = time.monotonic()
     i = 0
+    send = sock.sendto
     while i < n_total:
-        due = int((time.monotonic() - t0) * rate) + 1
-        while i < min(due, n_total):
-            data = _PAYLOAD.pack(i, _now_us())
-            m = enc.can_frame_encode(RX_SYSTEM, 0, 0, 8, 0x123456 | EFF, data)
-            sock.sendto(m.pack(enc), dest)
-            enc.seq = (enc.seq + 1) % 256
+        due = min(int((time.monotonic() - t0) * rate) + 1, n_total)
+        while i < due:
+            send(pre[i] or packet(i, _now_us()), dest)
             i += 1
         time.sleep(0.0005)
-    result.put({"sent": n_total, "send_s": time.monotonic() - t0})
+    result.put({"sent": n_total, "send_s": time.monotonic() - t0, "late_start": late})
 
 
 # --- the gateway (own process) --------------------------------------------------------------
@@ -220,7 +251,8 @@ def bench_route(router: str, rate: float, step_s: float) -> dict[str, Any]:
     """One step: ``rate`` MAVLink messages/s through ``router`` ('gateway' or 'mavproxy')."""
     ctx = mp.get_context("spawn")
     in_port, rx_port = _free_udp(), _free_udp()
-    start_at = time.monotonic() + (3.0 if router == "gateway" else 8.0)
+    # spawn + imports (+ MAVProxy's start) + the sender's packing, ~2 s per 50k messages
+    start_at = time.monotonic() + (3.0 if router == "gateway" else 8.0) + rate * step_s / 25e3
     rxq: Any = ctx.Queue()
     r = ctx.Process(target=receiver, args=(rx_port, None, False,
                                            start_at - time.monotonic() + step_s + 1.5, rxq))
@@ -263,17 +295,35 @@ def bench_route(router: str, rate: float, step_s: float) -> dict[str, Any]:
 
 
 def ramp(run: Any, rates: Sequence[float], step_s: float) -> dict[str, Any]:
+    """Run the offered rates in order until one clearly saturates.
+
+    ``max_lossless_per_s``: the highest step where every message arrived. That alone can hide
+    a backlog (queues absorb a short step), so ``max_sustained_per_s`` is the highest rate
+    up to which *every* step was lossless with a median latency under 5 ms (not falling
+    behind); the ratios use it.
+    """
     steps = []
     best = 0.0
+    sustained = 0.0
+    contiguous = True
     for rate in rates:
         st = run(rate, step_s)
         steps.append(st)
-        if st["lost"] == 0 and st["received"] > 0:
+        ok = st["lost"] == 0 and st["received"] > 0
+        if ok:
             best = rate
-        elif st["lost"] > 0.05 * st["sent"]:
+        if contiguous and ok and st["latency_us"]["p50"] < 5000:
+            sustained = rate
+        else:
+            contiguous = False
+        if st["lost"] > 0.05 * st["sent"]:
             break  # clearly saturated
-    p99_at_best = next((s["latency_us"]["p99"] for s in steps if s["offered_per_s"] == best), 0)
-    return {"max_lossless_per_s": best, "p99_us_at_max": p99_at_best, "steps": steps}
+
+    def p99(rate: float) -> int:
+        return next((s["latency_us"]["p99"] for s in steps if s["offered_per_s"] == rate), 0)
+
+    return {"max_lossless_per_s": best, "max_sustained_per_s": sustained,
+            "p99_us_at_sustained": p99(sustained), "steps": steps}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -284,10 +334,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-mavproxy", action="store_true")
     a = ap.parse_args(argv)
     step_s = a.step_s or (1.0 if a.quick else 3.0)
-    bridge_rates = [9000, 12000, 16000] if a.quick else [5000, 9000, 12000, 16000, 20000,
-                                                          25000, 30000]
+    bridge_rates = [9000, 12000, 16000] if a.quick else [
+        5000, 9000, 12000, 16000, 20000, 25000, 30000, 35000, 40000, 50000]
     route_rates = [2000, 5000, 9000, 12000, 16000] if a.quick else [
-        1000, 2000, 3000, 5000, 7000, 9000, 12000, 16000, 20000, 25000]
+        2000, 5000, 7000, 9000, 12000, 16000, 20000, 25000, 30000, 35000, 40000, 50000]
     result: dict[str, Any] = {"step_s": step_s, "cpus": os.cpu_count()}
     result["bridge_can_to_can_frame"] = ramp(bench_bridge, bridge_rates, step_s)
     result["route_gateway"] = ramp(lambda r, s: bench_route("gateway", r, s), route_rates,
@@ -303,9 +353,9 @@ def main(argv: list[str] | None = None) -> int:
     if have_mavproxy:
         result["route_mavproxy"] = ramp(lambda r, s: bench_route("mavproxy", r, s),
                                         route_rates, step_s)
-        mp_rate = result["route_mavproxy"]["max_lossless_per_s"]
-        gw = result["route_gateway"]["max_lossless_per_s"]
-        br = result["bridge_can_to_can_frame"]["max_lossless_per_s"]
+        mp_rate = result["route_mavproxy"]["max_sustained_per_s"]
+        gw = result["route_gateway"]["max_sustained_per_s"]
+        br = result["bridge_can_to_can_frame"]["max_sustained_per_s"]
         result["ratio_route_gateway_over_mavproxy"] = gw / mp_rate if mp_rate else None
         result["ratio_bridge_over_mavproxy_route"] = br / mp_rate if mp_rate else None
     text = json.dumps(result, indent=2)

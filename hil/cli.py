@@ -242,6 +242,19 @@ def _add_gateway(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.add_argument("--tlog", type=Path, help="write every MAVLink packet to this .tlog")
     p.add_argument("--expect-nodes", type=int, default=0,
                    help="report MAV_STATE_BOOT until this many nodes are found")
+    p.add_argument("--mavlink-extra", action="append", default=[], metavar="CONN",
+                   help="another MAVLink endpoint (repeatable): udpin:/udpout:/tcpin:HOST:PORT "
+                        "or a serial DEVICE[,BAUD]; binds 127.0.0.1 unless told otherwise")
+    p.add_argument("--signing-key", type=Path,
+                   help="MAVLink 2 signing key file (32 bytes or 64 hex digits)")
+    p.add_argument("--signing-passphrase",
+                   help="MAVLink 2 signing key from a passphrase (SHA-256, as MAVProxy)")
+    p.add_argument("--signed-links", type=int, nargs="+", metavar="INDEX",
+                   help="signed endpoints: 0 = --mavlink, 1.. = --mavlink-extra (default all)")
+    p.add_argument("--allow-unsigned", type=int, nargs="+", metavar="MSGID",
+                   help="message IDs accepted unsigned on signed links (default 109 RADIO_STATUS)")
+    p.add_argument("--system", type=int, default=1, help="MAVLink system ID (default 1)")
+    p.add_argument("--stats", type=Path, help="write link/forwarding statistics (JSON) at exit")
     p.set_defaults(func=_cmd_gateway)
 
 
@@ -249,7 +262,10 @@ def _cmd_gateway(a: argparse.Namespace) -> int:
     from gateway.daemon import main_gateway
 
     return main_gateway(a.bus, a.mavlink, lockstep=a.lockstep, tlog=a.tlog,
-                        expect_nodes=a.expect_nodes)
+                        expect_nodes=a.expect_nodes, extra_mavlink=a.mavlink_extra,
+                        signing_key=a.signing_key, signing_passphrase=a.signing_passphrase,
+                        signed_links=a.signed_links, allow_unsigned=a.allow_unsigned,
+                        system=a.system, stats=a.stats)
 
 
 CORE_COMMANDS = frozenset({"run", "up", "bus", "plant", "mcu", "gateway"})

@@ -36,7 +36,9 @@ def connect(conn: str, *, system: int, component: int, dialect: str = "common",
 def _buffered_packet_complete(mav: Any) -> bool:
     """Whether the parser's buffer starts with something it can consume without more bytes:
     a whole packet, or bytes that are not a packet start (a bad prefix)."""
-    buf, i, n = mav.buf, mav.buf_index, mav.buf_len()
+    buf: bytearray = mav.buf
+    i: int = mav.buf_index
+    n: int = mav.buf_len()
     magic = buf[i]
     if magic not in (0xFD, 0xFE):
         return True

@@ -460,7 +460,7 @@ def test_ground_station_parses_every_packet_of_a_datagram(sock: socket.socket) -
         sock.sendto(two, ("127.0.0.1", port))
         sock.sendto(one[:-3], ("127.0.0.1", port))  # truncated: garbage
         sock.sendto(one, ("127.0.0.1", port))
-        got = []
+        got: list[int] = []
         deadline = time.monotonic() + 3
         while len(got) < 3 and time.monotonic() < deadline:
             m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)

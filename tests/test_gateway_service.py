@@ -306,32 +306,33 @@ def test_ftp_server_read_eof_reset_and_eviction() -> None:
     srv = FtpServer(lambda path: content if path == "f" else None, max_sessions=2)
 
     def req(seq: int, op: int, session: int = 0, size: int = 0, offset: int = 0,
-            data: bytes = b"") -> list[tuple[int, ...]]:
+            data: bytes = b"") -> list[tuple[tuple[int, ...], bytes]]:
+        """(seq, session, opcode, size, req_opcode, burst_complete, pad, offset), data."""
         payload = struct.pack("<HBBBBBBI", seq, session, op, size, 0, 0, 0, offset) + data
         out = []
         for r in srv.handle(payload.ljust(251, b"\0")):
             assert len(r) == 251
-            out.append(struct.unpack("<HBBBBBBI", r[:12]) + (r[12:12 + r[4]],))
+            out.append((struct.unpack("<HBBBBBBI", r[:12]), r[12:12 + r[4]]))
         return out
 
-    (ack,) = req(0, OP_OPEN_RO, session=9, size=1, data=b"f")
-    assert ack[1] == 9 and ack[2] == OP_ACK and struct.unpack("<I", ack[8])[0] == 512
+    ((hdr, body),) = req(0, OP_OPEN_RO, session=9, size=1, data=b"f")
+    assert hdr[1] == 9 and hdr[2] == OP_ACK and struct.unpack("<I", body)[0] == 512
     data = b""
     for off in (0, 239, 478):
-        (r,) = req(1, OP_READ, session=9, size=239, offset=off)
-        assert r[2] == OP_ACK and r[7] == off
-        data += r[8]
+        ((hdr, body),) = req(1, OP_READ, session=9, size=239, offset=off)
+        assert hdr[2] == OP_ACK and hdr[7] == off
+        data += body
     assert data == content
-    (eof,) = req(2, OP_READ, session=9, size=239, offset=512)
-    assert eof[2] == OP_NAK and eof[8] == bytes([ERR_EOF])
+    ((hdr, body),) = req(2, OP_READ, session=9, size=239, offset=512)
+    assert hdr[2] == OP_NAK and body == bytes([ERR_EOF])
     # burst from an offset: complete flag on the last packet, sizes add up
     burst = req(3, OP_BURST_READ, session=9, size=100, offset=12)
-    assert sum(len(b[8]) for b in burst) == 500 and burst[-1][5] == 1
-    assert all(b[5] == 0 for b in burst[:-1])
+    assert sum(len(b) for _h, b in burst) == 500 and burst[-1][0][5] == 1
+    assert all(h[5] == 0 for h, _b in burst[:-1])
     # more sessions than allowed: the oldest is evicted, not the server locked
     req(4, OP_OPEN_RO, session=1, size=1, data=b"f")
     req(5, OP_OPEN_RO, session=2, size=1, data=b"f")
-    assert srv.evicted == 1 and req(6, OP_READ, session=9, size=10)[0][2] == OP_NAK
-    assert req(7, OP_RESET)[0][2] == OP_ACK and not srv.sessions
-    assert req(8, 99)[0][8] == bytes([7])  # unknown opcode
+    assert srv.evicted == 1 and req(6, OP_READ, session=9, size=10)[0][0][2] == OP_NAK
+    assert req(7, OP_RESET)[0][0][2] == OP_ACK and not srv.sessions
+    assert req(8, 99)[0][1] == bytes([7])  # unknown opcode
     assert srv.handle(b"\x01") == []  # short payload: ignored
