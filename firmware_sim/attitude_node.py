@@ -210,7 +210,6 @@ class AttitudeNode(McuNode):
         self.setpoints = [0, 0, 0, 0]
         self.saturated = False
         self.imu_timeout = False
-        self._in_control = False
         self._cache()
 
     @staticmethod
@@ -267,7 +266,7 @@ class AttitudeNode(McuNode):
 
     def safe_outputs(self) -> None:
         self.i_acc = [0, 0, 0]
-        if not self._in_control:
+        if not self.in_tick:
             self._send_setpoints([0, 0, 0, 0])
 
     # --- control --------------------------------------------------------------------------
@@ -319,13 +318,6 @@ class AttitudeNode(McuNode):
         return [min(self.w_max, (math.isqrt(4 * max(0, v)) + 1) >> 1) for v in sq]
 
     def control(self) -> int:
-        self._in_control = True
-        try:
-            return self._control()
-        finally:
-            self._in_control = False
-
-    def _control(self) -> int:
         fresh = bool(self.flags & 1)
         valid = bool(self.flags & 4)
         self.since_imu = 0 if fresh else self.since_imu + 1

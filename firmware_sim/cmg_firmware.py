@@ -225,7 +225,6 @@ class CMGController(McuNode):
         self.dac3 = 0
         self.dac4 = 0
         self.hinf_cycles = 0
-        self._in_control = False
         self._cache()
         self.pid = IntPID(PIDGains(self.params.get("KP_S"), self.params.get("KI_S"), 0, 8),
                           out_min=-DAC_MAX, out_max=DAC_MAX, i_limit=DAC_MAX, d_shift=0)
@@ -379,7 +378,7 @@ class CMGController(McuNode):
         self.pid.reset()
         self.mode = CMGMode.IDLE
         self.brakes = BRAKES_12
-        if not self._in_control:
+        if not self.in_tick:
             self._send_dac()
 
     def _send_dac(self) -> None:
@@ -391,13 +390,6 @@ class CMGController(McuNode):
                            brakes=self.brakes, flags=flags)
 
     def control(self) -> int:
-        self._in_control = True
-        try:
-            return self._control()
-        finally:
-            self._in_control = False
-
-    def _control(self) -> int:
         cycles = 0
         if self.state == NodeState.ARMED:
             self.ticks_armed += 1

@@ -81,7 +81,6 @@ class MotorModule(McuNode):
         self.since_speed = 0
         self.since_setpoint = 0
         self.setpoint_watchdog = True
-        self._in_control = False
         self._cache()
 
     @staticmethod
@@ -136,18 +135,11 @@ class MotorModule(McuNode):
     def safe_outputs(self) -> None:
         self.duty = 0
         self.law.reset()
-        if not self._in_control:  # outside a tick: drive the output low now, don't wait
+        if not self.in_tick:  # outside a tick: drive the output low now, don't wait
             self.send_actuator("MOTOR_PWM", seq=self.speed_seq, duty=0,
                                flags=2 if self.state == NodeState.FAULT else 0)
 
     def control(self) -> int:
-        self._in_control = True
-        try:
-            return self._control()
-        finally:
-            self._in_control = False
-
-    def _control(self) -> int:
         self.since_speed += 1
         self.since_setpoint += 1
         cycles = 0

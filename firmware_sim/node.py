@@ -128,6 +128,9 @@ class McuNode(ABC):
         self.cpu_load = 0
         self._tick_cycles = 0
         self._rx_this_tick = 0
+        #: True while :meth:`control` runs: outputs set outside a tick (failsafe on a command,
+        #: disarm) must be sent at once instead of waiting for the next tick's actuator frame
+        self.in_tick = False
         if params.load_error:
             self.fault |= Fault.PARAM_STORE
         self.state = NodeState.DISARMED
@@ -173,7 +176,11 @@ class McuNode(ABC):
         self._tick_cycles = self.cycles.tick_base + self.cycles.per_rx_frame * self._rx_this_tick
         self._rx_this_tick = 0
         n_tx = len(self.tx) + len(self.tx_last)
-        self._tick_cycles += self.control()
+        self.in_tick = True
+        try:
+            self._tick_cycles += self.control()
+        finally:
+            self.in_tick = False
         stat_div = self.status_divider()
         if stat_div and self.ticks % stat_div == 0:
             self.send_status()

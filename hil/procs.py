@@ -16,7 +16,19 @@ from types import TracebackType
 
 from hil.errors import ProcessError
 
-__all__ = ["ManagedProcess", "ProcessGroup", "start_timeout_s"]
+__all__ = ["ManagedProcess", "ProcessGroup", "start_timeout_s", "stop_process"]
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:
+    """End a child we started: SIGTERM, wait ``timeout_s``, then SIGKILL; its exit code."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
 
 
 def start_timeout_s() -> float:
@@ -72,14 +84,7 @@ class ManagedProcess:
         """SIGTERM, wait ``timeout_s``, then SIGKILL. Idempotent; returns the exit code."""
         if self.proc is None:
             return None
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        return stop_process(self.proc, timeout_s)
 
 
 class ProcessGroup:

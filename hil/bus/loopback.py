@@ -66,6 +66,7 @@ import can
 from can import CanProtocol
 
 from hil.errors import BusError, BusTimeoutError, ConfigError
+from hil.procs import stop_process
 
 __all__ = [
     "DEFAULT_QUEUE_FRAMES",
@@ -762,13 +763,7 @@ class HubProcess:
         proc, self._proc = self._proc, None
         if proc is None:
             return
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc, timeout_s)
 
     def __enter__(self) -> HubProcess:
         return self.start()

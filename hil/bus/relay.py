@@ -17,6 +17,7 @@ from pathlib import Path
 from types import TracebackType
 
 from hil.errors import BusError, BusTimeoutError, ConfigError
+from hil.procs import stop_process
 
 __all__ = ["RelayProcess", "free_port", "serve", "wait_for_port"]
 
@@ -140,14 +141,8 @@ class RelayProcess:
     def close(self, timeout_s: float = 5.0) -> None:
         """SIGTERM, wait, then SIGKILL if needed. Idempotent."""
         proc, self._proc = self._proc, None
-        if proc is None or proc.poll() is not None:
-            return
-        proc.terminate()
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        if proc is not None:
+            stop_process(proc, timeout_s)
 
     def __enter__(self) -> RelayProcess:
         return self.start()
