@@ -28,7 +28,7 @@ from firmware_sim.eeprom import ParamStore
 from firmware_sim.node import Fault, McuNode, NodeState
 from hil.bus.connection import open_bus
 from hil.errors import ConfigError
-from hil.timing import Pacer
+from hil.timing import Pacer, RealtimeSession
 
 __all__ = ["FIRMWARES", "NodeRunner", "make_node"]
 
@@ -113,12 +113,14 @@ class NodeRunner:
         lockstep: bool = False,
         plant_timeout_s: float = 1.0,
         record_lateness: bool = False,
+        spin_margin_ns: int = 200_000,
     ) -> None:
         self.node = node
         self.bus = bus
         self.lockstep = lockstep
         self.plant_timeout_s = plant_timeout_s
         self.record_lateness = record_lateness
+        self.spin_margin_ns = spin_margin_ns
         self.stats = RunStats()
         self._stop = False
         codec = node.codec
@@ -152,7 +154,7 @@ class NodeRunner:
         """Tick every ``node.period_s`` on absolute deadlines until stopped."""
         node, bus = self.node, self.bus
         period_ns = round(node.period_s * 1e9)
-        pacer = Pacer(period_ns)
+        pacer = Pacer(period_ns, spin_margin_ns=self.spin_margin_ns)
         end = None if duration_s is None else time.monotonic_ns() + int(duration_s * 1e9)
         node.send_status()
         self.flush()
@@ -231,14 +233,25 @@ def main_node(
     stats_path: Path | None,
     duration_s: float | None = None,
     options: dict[str, Any] | None = None,
+    spin_margin_us: int = 200,
+    fifo: int | None = None,
+    cpu: int | None = None,
 ) -> int:
-    """Entry point of ``hil mcu``: run until SIGTERM/SIGINT; returns the exit code."""
+    """Entry point of ``hil mcu``: run until SIGTERM/SIGINT; returns the exit code.
+
+    Real time: ``spin_margin_us`` is the pacer's sleep-then-spin margin (0 = sleep only);
+    ``fifo`` a SCHED_FIFO priority and ``cpu`` a CPU to pin to, applied when permitted (what
+    was refused is printed and written to the stats file, never hidden).
+    """
     node = make_node(firmware, node_id, store=store, period_s=period_s, options=options)
     if node.params.load_error:
         log.warning("node %d: %s", node_id, node.params.load_error)
     bus = open_bus(bus_conn)
     runner = NodeRunner(node, bus, lockstep=lockstep, plant_timeout_s=plant_timeout_s,
-                        record_lateness=stats_path is not None)
+                        record_lateness=stats_path is not None,
+                        spin_margin_ns=spin_margin_us * 1000)
+    session = RealtimeSession(fifo, cpus=[cpu] if cpu is not None else None,
+                              lock_memory=fifo is not None, hold_latency=fifo is not None)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         runner.stop()
@@ -247,12 +260,22 @@ def main_node(
     signal.signal(signal.SIGINT, on_signal)
     print(f"mcu {firmware} node {node_id} on {bus_conn} "
           f"({'lockstep' if lockstep else f'{1 / period_s:.0f} Hz real time'})", flush=True)
+    report = None
     try:
-        stats = runner.run_lockstep() if lockstep else runner.run_realtime(duration_s)
+        if lockstep or (fifo is None and cpu is None):
+            stats = runner.run_lockstep() if lockstep else runner.run_realtime(duration_s)
+        else:
+            with session:
+                report = session.report
+                for note in report.notes if report else ():
+                    print(f"mcu: real-time request refused: {note}", flush=True)
+                stats = runner.run_realtime(duration_s)
     finally:
         runner.close()
     if stats_path is not None:
         doc = {**stats.to_json(), "rx_overflow": node.rx_overflow, "malformed": node.malformed,
-               "node_overruns": node.overruns, "cpu_load_pct": node.cpu_load}
+               "node_overruns": node.overruns, "cpu_load_pct": node.cpu_load,
+               "spin_margin_us": spin_margin_us,
+               "realtime": report.as_dict() if report else None}
         stats_path.write_text(json.dumps(doc, indent=1))
     return 0

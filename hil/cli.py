@@ -214,6 +214,13 @@ def _add_mcu(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--duration", type=_positive(float), help="real time: stop after N s")
     p.add_argument("--options", default="{}",
                    help="firmware options as JSON (a scenario node's extra keys)")
+    p.add_argument("--spin-margin-us", type=int, default=200,
+                   help="real time: sleep until this many µs before each deadline, then spin "
+                   "(default 200; 0 = sleep only)")
+    p.add_argument("--fifo", type=int, metavar="PRIO",
+                   help="real time: SCHED_FIFO priority 1..99 (+ mlockall, cpu_dma_latency 0) "
+                   "when permitted")
+    p.add_argument("--cpu", type=int, help="real time: pin to this CPU when permitted")
     p.set_defaults(func=_cmd_mcu)
 
 
@@ -222,6 +229,10 @@ def _cmd_mcu(a: argparse.Namespace) -> int:
 
     if not 1 <= a.node <= 15:
         raise ConfigError(f"--node must be 1..15, got {a.node}")
+    if a.fifo is not None and not 1 <= a.fifo <= 99:
+        raise ConfigError(f"--fifo must be a SCHED_FIFO priority 1..99, got {a.fifo}")
+    if a.spin_margin_us < 0:
+        raise ConfigError(f"--spin-margin-us must be >= 0, got {a.spin_margin_us}")
     try:
         options = json.loads(a.options)
     except json.JSONDecodeError as exc:
@@ -230,7 +241,8 @@ def _cmd_mcu(a: argparse.Namespace) -> int:
         raise ConfigError("--options must be a JSON object")
     return main_node(a.firmware, a.node, a.bus, lockstep=a.lockstep, period_s=1.0 / a.rate,
                      store=a.store, plant_timeout_s=a.plant_timeout, stats_path=a.stats,
-                     duration_s=a.duration, options=options)
+                     duration_s=a.duration, options=options,
+                     spin_margin_us=a.spin_margin_us, fifo=a.fifo, cpu=a.cpu)
 
 
 def _add_gateway(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
