@@ -34,7 +34,7 @@ from hil.gcs import GroundStation
 from hil.outputs import LoggedFrame, write_can_log, write_json
 from hil.plant_node import FREE_RUN, SimCommand, SimState
 from hil.procs import ProcessGroup, start_timeout_s
-from hil.protocol.codec import Codec
+from hil.protocol.codec import Codec, Frame
 from hil.scenario import RunSettings, Scenario, Step
 
 __all__ = ["BusLogger", "Rig", "RunResult", "run_scenario"]
@@ -74,10 +74,12 @@ class BusLogger:
         self._t0 = time.monotonic_ns()
         self._stop = threading.Event()
         # frames whose 16-bit seq is the plant step (the lockstep clock of each plant family)
-        self._seq_bases = {Codec().frame_id(n, 0) for n in ("MOTOR_SPEED", "CMG_SAMPLE")
-                           if n in {m.name for m in Codec().db.messages}}
-        self._status_id = Codec().frame_id("SIM_STATUS", 0)
-        self._node_status_base = Codec().frame_id("NODE_STATUS", 0)
+        codec = Codec()
+        names = {m.name for m in codec.db.messages}
+        self._seq_bases = {codec.frame_id(n, 0) for n in ("MOTOR_SPEED", "CMG_SAMPLE")
+                           if n in names}
+        self._status_id = codec.frame_id("SIM_STATUS", 0)
+        self._node_status_base = codec.frame_id("NODE_STATUS", 0)
         self.node_status: dict[int, tuple[int, int]] = {}
         self.sim_status: tuple[int, int] = (-1, -1)  # (state, step) of the last SIM_STATUS
         self._last_status_data = b""
@@ -241,8 +243,8 @@ class Rig:
             msg = self.ctl.recv(timeout=0.2)
             if msg is not None:
                 f = self.codec.decode(msg)
-                if (not isinstance(f, tuple) and getattr(f, "name", "") == "SIM_STATUS"
-                        and f["step"] >= step and f["state"] != SimState.RUNNING):  # type: ignore[index]
+                if (isinstance(f, Frame) and f.name == "SIM_STATUS" and f["step"] >= step
+                        and f["state"] != SimState.RUNNING):
                     return
             now = time.monotonic()
             if msg is None or now - last_check > 0.5:

@@ -28,7 +28,7 @@ from can.typechecking import CanFilter
 
 from hil.bus.connection import open_bus
 from hil.errors import BusTimeoutError
-from hil.plants.base import PlantModel
+from hil.plants.base import PlantModel, SensorFrame
 from hil.protocol.codec import BadFrame, Codec, Frame
 from hil.timing import Pacer
 
@@ -109,8 +109,8 @@ class PlantRunner:
         self.bus.send(self.codec.encode("SIM_STATUS", 0, state=state, step=self.step & 0xFFFFFFFF,
                                         period_us=min(65535, round(self.period_s * 1e6))))
 
-    def _send_samples(self) -> None:
-        for sf in self.model.sample(self.step):
+    def _send(self, frames: list[SensorFrame]) -> None:
+        for sf in frames:
             self.bus.send(self.codec.encode(sf.name, sf.node, **sf.signals))
             if self._latency_path is not None and "seq" in sf.signals:
                 self._latency.append(("tx", sf.name, sf.node, sf.signals["seq"],
@@ -167,8 +167,7 @@ class PlantRunner:
             next_beat = time.monotonic() + PAUSED_HEARTBEAT_S
             self._record()
             for frames, keys in self.model.stages(self.step):
-                for sf in frames:
-                    self.bus.send(self.codec.encode(sf.name, sf.node, **sf.signals))
+                self._send(frames)
                 self._barrier(keys)
                 if self._stop:
                     break
@@ -214,7 +213,7 @@ class PlantRunner:
         pacer = Pacer(round(self.period_s * 1e9))
         limit = None if duration_s is None else round(duration_s / self.period_s)
         self._record()
-        self._send_samples()
+        self._send(self.model.sample(self.step))
         while not self._stop and (limit is None or self.step < limit):
             while (rem := pacer.remaining_ns() - pacer.spin_margin_ns) > 0:
                 msg = self.bus.recv(timeout=rem / 1e9)
@@ -227,7 +226,7 @@ class PlantRunner:
             self.model.advance(self.period_s)
             self.step += 1
             self._record()
-            self._send_samples()
+            self._send(self.model.sample(self.step))
             if self.step % 100 == 0:
                 self._send_status(SimState.RUNNING)
         self._send_status(SimState.FINISHED)

@@ -35,3 +35,23 @@ def test_realtime_session_is_reported_in_stats(tmp_path: Path) -> None:
                                                for n in rt["notes"])
     for note in rt["notes"]:
         assert note in r.stdout
+
+
+def test_bad_json_options_and_params_are_one_clear_line() -> None:
+    r = hil("mcu", "--firmware", "motor_module", "--node", "1", "--bus", "virtual:x",
+            "--options", "[1, 2]")
+    assert r.returncode == 2 and "--options must be a JSON object" in r.stderr
+    r = hil("mcu", "--firmware", "motor_module", "--node", "1", "--bus", "virtual:x",
+            "--options", "{nope")
+    assert r.returncode == 2 and "--options: not JSON" in r.stderr
+    r = hil("mcu", "--firmware", "motor_module", "--node", "1", "--bus", "virtual:x",
+            "--options", '{"warp": 9}')
+    assert r.returncode == 2 and "firmware motor_module" in r.stderr
+    r = hil("plant", "--model", "os4_motor", "--bus", "virtual:x", "--params", "{nope")
+    assert r.returncode == 2 and "--params: not JSON" in r.stderr
+    r = hil("plant", "--model", "os4_motor", "--bus", "virtual:x", "--params",
+            '{"params": {"R": -1}}')
+    assert r.returncode == 2 and "R must be finite and > 0" in r.stderr
+    r = hil("plant", "--model", "os4_motor", "--bus", "virtual:x", "--params", '{"warp": 1}')
+    assert r.returncode == 2 and "unexpected keyword argument 'warp'" in r.stderr
+    assert "Traceback" not in r.stderr

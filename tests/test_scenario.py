@@ -55,6 +55,9 @@ def test_good(tmp_path: Path) -> None:
         ("  - t: 0.1", "  - t: 9.0", ":9: timeline[0].t"),
         ("{node: 1, percent: 50}", "{node: 1, percent: 5, speed: 2}",
          ":10: timeline[0].motor_test"),
+        ("    motor_test: {node: 1, percent: 50}", "    command: {command: fly}",
+         ":10: timeline[0].command"),
+        ("duration_s: 1.0", "duration_s: 1.0\nplant_timeout_s: 0", ":3: plant_timeout_s"),
     ],
 )
 def test_errors_name_line_and_field(tmp_path: Path, old: str, new: str, where: str) -> None:
