@@ -96,21 +96,37 @@ class GroundStation:
             got[m.param_index] = (m.param_id, m.param_value)
         return dict(got.values())
 
-    def read_param(self, name: str, timeout_s: float = 3.0) -> float:
-        """PARAM_REQUEST_READ by name; the value from the answering PARAM_VALUE."""
-        self.conn.mav.param_request_read_send(self.target_system, self.target_component,
-                                              name.encode(), -1)
-        m = self.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name,
-                      timeout_s, f"PARAM_VALUE {name}")
-        return float(m.param_value)
+    def _param_exchange(self, send: Callable[[], None], name: str, timeout_s: float,
+                        retries: int) -> float:
+        """Send, wait up to ``timeout_s`` for PARAM_VALUE ``name``; resend up to ``retries``
+        times in all, as QGroundControl and MAVProxy do (both requests are idempotent)."""
+        for attempt in range(retries):
+            send()
+            try:
+                m = self.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name,
+                              timeout_s, f"PARAM_VALUE {name}")
+            except PeerTimeoutError:
+                if attempt == retries - 1:
+                    raise
+                continue
+            return float(m.param_value)
+        raise PeerTimeoutError(f"no PARAM_VALUE {name}")  # pragma: no cover (retries >= 1)
 
-    def set_param(self, name: str, value: float, timeout_s: float = 3.0) -> float:
+    def read_param(self, name: str, timeout_s: float = 1.5, retries: int = 3) -> float:
+        """PARAM_REQUEST_READ by name; the value from the answering PARAM_VALUE."""
+        return self._param_exchange(
+            lambda: self.conn.mav.param_request_read_send(
+                self.target_system, self.target_component, name.encode(), -1),
+            name, timeout_s, retries)
+
+    def set_param(self, name: str, value: float, timeout_s: float = 1.5,
+                  retries: int = 3) -> float:
         """PARAM_SET; returns the value the vehicle reports as stored (old one if refused)."""
-        self.conn.mav.param_set_send(self.target_system, self.target_component, name.encode(),
-                                     float(value), mav.MAV_PARAM_TYPE_REAL32)
-        m = self.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name,
-                      timeout_s, f"PARAM_VALUE {name}")
-        return float(m.param_value)
+        return self._param_exchange(
+            lambda: self.conn.mav.param_set_send(
+                self.target_system, self.target_component, name.encode(), float(value),
+                mav.MAV_PARAM_TYPE_REAL32),
+            name, timeout_s, retries)
 
     def command(self, command: int, *params: float, timeout_s: float = 2.0,
                 retries: int = 3) -> int:
