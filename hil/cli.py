@@ -57,11 +57,14 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     g.add_argument("--realtime", dest="mode", action="store_const", const="realtime",
                    help="every process paces itself on the monotonic clock")
     p.add_argument("--out", type=Path, help="run directory (default ./runs/NAME-TIME)")
-    p.add_argument("--bus", help="bus connection string, or 'hub' (start a hilbus hub), "
-                   "'relay' (start a python-can-remote relay on 127.0.0.1); default auto = "
-                   "socketcan:vcan0 if present, else hub; env HIL_BUS")
+    p.add_argument("--bus", help="bus connection string, or 'mesh' (a fresh hub-less hilmesh "
+                   "channel), 'hub' (start a hilbus hub), 'relay' (start a python-can-remote "
+                   "relay on 127.0.0.1); default auto = socketcan:vcan0 if present, else mesh; "
+                   "env HIL_BUS")
     p.add_argument("--mavlink", help="gateway MAVLink endpoint (default udpin:127.0.0.1:FREE); "
                    "env HIL_MAVLINK")
+    p.add_argument("--pin", help="lockstep CPU placement: auto (plant and MCUs share the last "
+                   "CPU, everything else the others), off, or a CPU number; env HIL_PIN")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_run)
 
@@ -71,7 +74,8 @@ def _cmd_run(a: argparse.Namespace) -> int:
     from hil.scenario import load_scenario, resolve_settings
 
     sc = load_scenario(a.scenario)
-    settings = resolve_settings(sc, cli={"mode": a.mode, "bus": a.bus, "mavlink": a.mavlink})
+    settings = resolve_settings(sc, cli={"mode": a.mode, "bus": a.bus, "mavlink": a.mavlink,
+                                         "pin": a.pin})
     if not a.quiet:
         print(f"scenario {sc.name}: {sc.duration_s:g} s at {sc.rate_hz:g} Hz, {settings.mode}, "
               f"{len(sc.nodes)} node(s), plant {sc.plant_model}", flush=True)

@@ -215,8 +215,9 @@ def mcu_lateness(stats: dict[str, Any]) -> dict[str, Any]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``loop`` options."""
     p.add_argument("--bus", default="hub",
-                   help="hub (start a hilbus hub), relay (start a python-can-remote relay), "
-                   "or a connection string (hilbus:NAME, remote:ws://...) (default hub)")
+                   help="mesh (a fresh hilmesh channel), hub (start a hilbus hub), relay "
+                   "(start a python-can-remote relay), or a connection string (hilmesh:NAME, "
+                   "hilbus:NAME, remote:ws://...) (default hub)")
     p.add_argument("--start", action="store_true",
                    help="start the hub / relay the connection string names, then stop it")
     p.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default 1000)")

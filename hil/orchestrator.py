@@ -28,10 +28,12 @@ import can
 from hil.analysis import RunContext, analyzer_for
 from hil.bus.connection import open_bus
 from hil.bus.loopback import HubProcess
+from hil.bus.mesh import MeshChannel
 from hil.bus.relay import RelayProcess, free_port
 from hil.errors import ConfigError, HilError, PeerTimeoutError, ProcessError
 from hil.gcs import GroundStation
 from hil.outputs import LoggedFrame, write_can_log, write_json
+from hil.placement import CpuPlan, plan_cpus
 from hil.plant_node import FREE_RUN, SimCommand, SimState
 from hil.procs import ProcessGroup, start_timeout_s
 from hil.protocol.codec import Codec, Frame
@@ -43,8 +45,8 @@ log = logging.getLogger(__name__)
 
 
 def default_bus() -> str:
-    """``socketcan:vcan0`` when the kernel has it, else ``hub`` (start a hilbus hub)."""
-    return "socketcan:vcan0" if Path("/sys/class/net/vcan0").exists() else "hub"
+    """``socketcan:vcan0`` when the kernel has it, else ``mesh`` (a fresh hilmesh channel)."""
+    return "socketcan:vcan0" if Path("/sys/class/net/vcan0").exists() else "mesh"
 
 
 def gcs_side(gateway_conn: str) -> str:
@@ -162,7 +164,9 @@ class Rig:
         self.out = out_dir
         self.lockstep = lockstep
         self.procs = ProcessGroup()
-        self.relay: RelayProcess | HubProcess | None = None
+        self.relay: RelayProcess | HubProcess | MeshChannel | None = None
+        self.placement = CpuPlan()
+        self._saved_affinity: set[int] | None = None
         self.bus_conn = ""
         self.gateway_conn = ""
         self.gcs: GroundStation | None = None
@@ -178,7 +182,14 @@ class Rig:
         bus = self.settings.bus
         if bus == "auto":
             bus = default_bus()
-        if bus == "relay":  # python-can-remote: interoperable (WebSocket), slower
+        self.placement = plan_cpus(self.settings.pin, lockstep=self.lockstep)
+        if self.placement.rest is not None:  # this process and the threads it starts
+            self._saved_affinity = os.sched_getaffinity(0)
+            self.placement.place_rest(0)
+        if bus == "mesh":  # hilmesh: no server process, one global order, fastest lockstep
+            self.relay = MeshChannel().start()
+            bus = self.relay.conn
+        elif bus == "relay":  # python-can-remote: interoperable (WebSocket), slower
             self.relay = RelayProcess(log_path=out / "relay.log").start()
             bus = self.relay.conn
         elif bus == "hub":  # hilbus: one global frame order, ~3x faster round trips
@@ -196,21 +207,30 @@ class Rig:
         self.ctl = open_bus(bus)
         self.ctl.set_filters([{"can_id": self.codec.frame_id("SIM_STATUS", 0),
                                "can_mask": 0x7FF, "extended": False}])
-        self.procs.start("plant", ["plant", "--model", sc.plant_model, "--params",
-                                   json.dumps(sc.plant_params), "--bus", bus, *rate, *mode,
-                                   "--record", str(out / "plant.csv")], out / "plant.log")
+        if self.relay is not None and self.relay.pid is not None:
+            self.placement.place_chain(self.relay.pid)  # a hub or relay carries the chain
+        plant = self.procs.start("plant", ["plant", "--model", sc.plant_model, "--params",
+                                           json.dumps(sc.plant_params), "--bus", bus, *rate,
+                                           *mode, "--record", str(out / "plant.csv")],
+                                 out / "plant.log")
+        self._place_chain(plant.pid)
         for n in sc.nodes:
             # lockstep: the plant-lost watchdog is wall-clock; 5 s rides out load stalls
             stats = ["--plant-timeout", repr(sc.plant_timeout_s)] if self.lockstep else [
                 "--stats", str(out / f"mcu{n.id}_pacing.json")]
             opts = ["--options", json.dumps(dict(n.options))] if n.options else []
-            self.procs.start(f"mcu{n.id}", ["mcu", "--firmware", n.firmware, "--node", str(n.id),
-                                            "--bus", bus, *rate, *mode, *stats, *opts, "--store",
-                                            str(out / f"eeprom_node{n.id}.json")],
-                             out / f"mcu{n.id}.log")
-        self.procs.start("gateway", ["gateway", "--bus", bus, "--mavlink", mav, *mode,
-                                     "--tlog", str(out / "gateway.tlog"), "--expect-nodes",
-                                     str(len(sc.nodes))], out / "gateway.log")
+            mcu = self.procs.start(f"mcu{n.id}", ["mcu", "--firmware", n.firmware, "--node",
+                                                  str(n.id), "--bus", bus, *rate, *mode, *stats,
+                                                  *opts, "--store",
+                                                  str(out / f"eeprom_node{n.id}.json")],
+                                   out / f"mcu{n.id}.log")
+            self._place_chain(mcu.pid)
+        gateway = self.procs.start("gateway", ["gateway", "--bus", bus, "--mavlink", mav, *mode,
+                                               "--tlog", str(out / "gateway.tlog"),
+                                               "--expect-nodes", str(len(sc.nodes))],
+                                   out / "gateway.log")
+        if gateway.pid is not None:
+            self.placement.place_rest(gateway.pid)
         self.procs.wait_output("gateway", "gateway:")
         self.procs.wait_output("plant", "plant ")
         if with_gcs:
@@ -227,6 +247,10 @@ class Rig:
                             "the gateway never reported ready (nodes missing?):\n"
                             + self.procs.by_role("gateway").log_tail()
                         ) from None
+
+    def _place_chain(self, pid: int | None) -> None:
+        if pid is not None:
+            self.placement.place_chain(pid)
 
     # --- plant control -----------------------------------------------------------------------
     def sim(self, command: int, step: int = 0) -> None:
@@ -325,6 +349,10 @@ class Rig:
             if self.relay is not None:
                 self.relay.close()
                 self.relay = None
+            if self._saved_affinity is not None:
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(0, self._saved_affinity)
+                self._saved_affinity = None
         return codes
 
 
@@ -351,6 +379,7 @@ def run_scenario(
     try:
         rig.start()
         results["bus"] = rig.bus_conn
+        results["cpu_placement"] = rig.placement.as_dict()
         results["mavlink"] = rig.gateway_conn
         assert rig.logger is not None and rig.gcs is not None
         results["params"] = rig.gcs.fetch_params()

@@ -4,7 +4,8 @@ A scenario names the plant, the nodes and their firmware, the rate, the bus, the
 ground-station actions and the pass/fail checks. See ``hil/scenarios/os4_motor_step.yaml``.
 
 Run settings are resolved by :func:`resolve_settings` with one precedence:
-command line > environment (``HIL_BUS``, ``HIL_MAVLINK``, ``HIL_MODE``) > scenario > defaults.
+command line > environment (``HIL_BUS``, ``HIL_MAVLINK``, ``HIL_MODE``, ``HIL_PIN``) > scenario >
+defaults.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Any
 import yaml
 
 from hil.errors import ConfigError
+from hil.placement import parse_pin
 
 __all__ = [
     "ACTIONS",
@@ -109,6 +111,7 @@ class Scenario:
     timeline: tuple[Step, ...]
     checks: Mapping[str, float]
     plant_timeout_s: float = 5.0
+    pin: str = ""  # CPU placement (hil.placement); "" = not set in the scenario
 
     @property
     def period_s(self) -> float:
@@ -123,7 +126,7 @@ class Scenario:
 
 _TOP = {
     "name", "description", "rate_hz", "duration_s", "mode", "bus", "mavlink", "plant", "nodes",
-    "timeline", "checks", "plant_timeout_s",
+    "timeline", "checks", "plant_timeout_s", "pin",
 }
 
 
@@ -270,6 +273,7 @@ def load_scenario(ref: str | Path) -> Scenario:
         mode=mode,
         bus=ctx.get(doc, "bus", str, "", default="auto"),
         mavlink=ctx.get(doc, "mavlink", str, "", default="auto"),
+        pin=_pin(ctx, doc),
         plant_model=plant_model,
         plant_params=_plain(plant_params),
         nodes=tuple(nodes),
@@ -296,6 +300,16 @@ def _plain(v: Any) -> Any:
     return v
 
 
+def _pin(ctx: _Ctx, doc: _Map) -> str:
+    if "pin" not in doc:
+        return ""
+    v = ctx.get(doc, "pin", (str, int), "")
+    try:
+        return parse_pin(str(v))
+    except ConfigError as exc:
+        raise ctx.err(doc.lines["pin"], "pin", str(exc)) from None
+
+
 @dataclass(frozen=True)
 class RunSettings:
     """Resolved run settings (see the module docstring for the precedence)."""
@@ -304,6 +318,7 @@ class RunSettings:
     bus: str
     mavlink: str
     sources: Mapping[str, str]
+    pin: str = "auto"  # CPU placement of the lockstep chain (hil.placement)
 
 
 def resolve_settings(
@@ -312,10 +327,11 @@ def resolve_settings(
     cli: Mapping[str, str | None],
     env: Mapping[str, str] | None = None,
 ) -> RunSettings:
-    """CLI > environment > scenario > defaults, for ``mode``, ``bus`` and ``mavlink``."""
+    """CLI > environment > scenario > defaults, for ``mode``, ``bus``, ``mavlink`` and ``pin``."""
     env = os.environ if env is None else env
-    defaults = {"mode": "lockstep", "bus": "auto", "mavlink": "auto"}
-    from_scenario = {"mode": scenario.mode, "bus": scenario.bus, "mavlink": scenario.mavlink}
+    defaults = {"mode": "lockstep", "bus": "auto", "mavlink": "auto", "pin": "auto"}
+    from_scenario = {"mode": scenario.mode, "bus": scenario.bus, "mavlink": scenario.mavlink,
+                     "pin": scenario.pin}
     out: dict[str, str] = {}
     sources: dict[str, str] = {}
     for key in defaults:
@@ -330,4 +346,8 @@ def resolve_settings(
                 break
     if out["mode"] not in ("lockstep", "realtime"):
         raise ConfigError(f"mode ({sources['mode']}): must be lockstep or realtime")
-    return RunSettings(out["mode"], out["bus"], out["mavlink"], sources)
+    try:
+        pin = parse_pin(out["pin"])
+    except ConfigError as exc:
+        raise ConfigError(f"pin ({sources['pin']}): {exc}") from None
+    return RunSettings(out["mode"], out["bus"], out["mavlink"], sources, pin)

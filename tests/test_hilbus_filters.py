@@ -10,7 +10,8 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.bus.loopback import _F_EXTENDED, _FRAME, HubProcess, LoopbackBus, _Client
+from hil.bus.loopback import _FRAME, HubProcess, LoopbackBus, _Client
+from hil.bus.wire import F_EXTENDED as _F_EXTENDED
 
 
 def _client(filters: tuple[tuple[int, int, int], ...] | None) -> _Client:

@@ -1,8 +1,9 @@
 """One contract, every bus transport (python-can's back2back style).
 
 Transports: ``virtual`` (in-process), ``remote`` (a python-can-remote relay child process),
-``hilbus`` (a hilbus hub child process) and ``socketcan:vcan0`` when ``/sys/class/net/vcan0``
-exists. ``HIL_CONTRACT_BUSES=socketcan:vcan0,hilbus`` selects the list explicitly.
+``hilbus`` (a hilbus hub child process), ``hilmesh`` (hub-less: no server) and
+``socketcan:vcan0`` when ``/sys/class/net/vcan0`` exists.
+``HIL_CONTRACT_BUSES=socketcan:vcan0,hilbus`` selects the list explicitly.
 
 Checks: broadcast to all peers, own-echo option, per-sender and global ordering (two senders,
 two receivers that must agree), CAN FD, extended IDs, no silent loss under a burst (delivered +
@@ -32,6 +33,7 @@ from hil.bench.servers import ChildRelay
 from hil.bench.stats import sequence_gaps
 from hil.bus import open_bus
 from hil.bus.loopback import HubProcess, LoopbackBus
+from hil.bus.mesh import MeshChannel
 from hil.bus.relay import RelayProcess, free_port
 from hil.errors import BusError
 
@@ -40,7 +42,7 @@ SEQ = struct.Struct("<HI")  # sender tag, sequence number
 
 
 def _default_buses() -> list[str]:
-    buses = ["virtual", "remote", "hilbus"]
+    buses = ["virtual", "remote", "hilbus", "hilmesh"]
     if Path("/sys/class/net/vcan0").exists():
         buses.append("socketcan:vcan0")
     return buses
@@ -95,6 +97,12 @@ def server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFact
             yield name, hub
         finally:
             hub.close()
+    elif name == "hilmesh":
+        mesh = MeshChannel(runtime_dir=tmp_path_factory.mktemp("hilmesh"))
+        try:
+            yield name, mesh
+        finally:
+            mesh.close()
     elif name.startswith("socketcan:"):
         iface = name.split(":", 1)[1]
         if not Path(f"/sys/class/net/{iface}").exists():
@@ -127,6 +135,9 @@ def transport(server: tuple[str, Any]) -> Iterator[Transport]:
     elif name == "hilbus":
         hub: HubProcess = srv
         conn = f"{hub.conn}?runtime_dir={hub.runtime_dir}"
+        t = Transport(name, lambda own: open_bus(conn, receive_own_messages=own), conn)
+    elif name == "hilmesh":
+        conn = srv.conn
         t = Transport(name, lambda own: open_bus(conn, receive_own_messages=own), conn)
     else:
         conn = f"socketcan:{srv}?fd=true"

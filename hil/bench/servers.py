@@ -11,6 +11,7 @@ from typing import Protocol
 
 from hil.bus.connection import parse_connection
 from hil.bus.loopback import HubProcess
+from hil.bus.mesh import MeshChannel
 from hil.bus.relay import LOOPBACK, RelayProcess, wait_for_port
 from hil.errors import ConfigError
 
@@ -100,13 +101,17 @@ def start_server(conn: str) -> Server:
 def resolve_bus(bus: str, *, start: bool = False) -> tuple[str, Server | None]:
     """The connection string a bench uses, and the server it started for it (or None).
 
+    ``mesh`` names a fresh hilmesh channel (nothing to start; its files are removed at close),
     ``hub`` starts a fresh hilbus hub, ``relay`` a python-can-remote relay on a free loopback
-    port (as ``hil run --bus hub|relay`` does); any other string is a connection string,
+    port (as ``hil run --bus mesh|hub|relay`` does); any other string is a connection string,
     whose server is started only with ``start`` (see :func:`start_server`).
 
     :raises ConfigError: malformed connection string, or nothing to start for it.
     :raises BusError: the server could not be started.
     """
+    if bus == "mesh":
+        mesh = MeshChannel()
+        return mesh.conn, mesh
     if bus == "hub":
         hub = HubProcess().start()
         return hub.conn, hub

@@ -6,7 +6,8 @@ A connection string is ``SCHEME:CHANNEL[?key=value&...]``:
 ``socketcan:vcan0``         Linux SocketCAN (kernel CAN, ``vcan0`` / ``can0``)
 ``remote:ws://H:P/``        python-can-remote relay (``hil bus`` starts one on 127.0.0.1)
 ``virtual:NAME``            python-can's in-process virtual bus (tests in one process)
-``hilbus:NAME``             hilgate's loopback bus plugin (fast inter-process lockstep)
+``hilbus:NAME``             hilgate's loopback bus with a hub process (one global order)
+``hilmesh:NAME``            hilgate's hub-less loopback bus (fastest lockstep, no server)
 ``pcan:PCAN_USBBUS1``       any other python-can interface, by its name
 ==========================  ================================================================
 
@@ -82,6 +83,7 @@ _SCHEMES: dict[str, tuple[str, Callable[[str], str], dict[str, Any]]] = {
     "remote": ("remote", _remote_channel, {}),
     "virtual": ("virtual", _plain, {}),
     "hilbus": ("hilbus", _plain, {}),
+    "hilmesh": ("hilmesh", _plain, {}),
 }
 
 

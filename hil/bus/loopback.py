@@ -65,6 +65,7 @@ from typing import Any
 import can
 from can import CanProtocol
 
+from hil.bus.wire import F_EXTENDED, F_FD, flags_of, message_of, payload_of
 from hil.errors import BusError, BusTimeoutError, ConfigError
 from hil.procs import stop_process
 
@@ -106,12 +107,6 @@ _T_FILTER = 6
 _FILTER = struct.Struct("<IIB")
 _MAX_FILTERS = 64
 
-_F_EXTENDED = 0x01
-_F_REMOTE = 0x02
-_F_ERROR = 0x04
-_F_FD = 0x08
-_F_BRS = 0x10
-_F_ESI = 0x20
 
 _HELLO_OWN = 0x01
 
@@ -119,11 +114,12 @@ _MAX_DGRAM = _FRAME.size + 64
 _FOREVER_S = 3600.0  # recv(timeout=None) waits in slices of this, s
 
 
-def channel_dir(channel: str, runtime_dir: str | os.PathLike[str] | None = None) -> Path:
-    """The directory holding a channel's hub socket.
+def channel_dir(channel: str, runtime_dir: str | os.PathLike[str] | None = None, *,
+                kind: str = "hilbus") -> Path:
+    """The directory holding a channel's sockets (``kind``: ``hilbus`` or ``hilmesh``).
 
     ``runtime_dir`` defaults to ``$HIL_RUNTIME_DIR``, then ``$XDG_RUNTIME_DIR``, then the
-    system temporary directory; the channel lives in ``<it>/hilbus-<uid>/<channel>/``.
+    system temporary directory; the channel lives in ``<it>/<kind>-<uid>/<channel>/``.
 
     :raises ConfigError: the channel name is not 1–64 characters of ``[A-Za-z0-9_.-]``.
     """
@@ -137,26 +133,15 @@ def channel_dir(channel: str, runtime_dir: str | os.PathLike[str] | None = None)
         or os.environ.get("XDG_RUNTIME_DIR")
         or tempfile.gettempdir()
     )
-    return Path(base).resolve() / f"hilbus-{os.getuid()}" / channel
+    return Path(base).resolve() / f"{kind}-{os.getuid()}" / channel
 
 
 def _encode(msg: can.Message, sender: int) -> bytes:
-    flags = (
-        (_F_EXTENDED if msg.is_extended_id else 0)
-        | (_F_REMOTE if msg.is_remote_frame else 0)
-        | (_F_ERROR if msg.is_error_frame else 0)
-        | (_F_FD if msg.is_fd else 0)
-        | (_F_BRS if msg.bitrate_switch else 0)
-        | (_F_ESI if msg.error_state_indicator else 0)
-    )
-    data = bytes(msg.data) if msg.data is not None else b""
-    limit = 64 if msg.is_fd else 8
-    if len(data) > limit:
-        raise ValueError(f"{len(data)} data bytes exceed the {limit}-byte limit of this frame")
-    length = msg.dlc if msg.is_remote_frame else len(data)
+    data, length = payload_of(msg)
     return (
         _FRAME.pack(
-            _T_FRAME, flags, length, msg.arbitration_id, 0, sender, 0, time.monotonic_ns()
+            _T_FRAME, flags_of(msg), length, msg.arbitration_id, 0, sender, 0,
+            time.monotonic_ns(),
         )
         + data
     )
@@ -181,7 +166,7 @@ class _Client:
         """True when the client's filters (if any) let a frame with ``arb``/``flags`` in."""
         if self.filters is None:
             return True
-        ext = 2 if flags & _F_EXTENDED else 1
+        ext = 2 if flags & F_EXTENDED else 1
         return any(arb & mask == can_id & mask and (want == 0 or want == ext)
                    for can_id, mask, want in self.filters)
 
@@ -563,25 +548,10 @@ class LoopbackBus(can.BusABC):
         own = sender == self._id
         if own and not self.receive_own_messages:
             return None
-        is_fd = bool(flags & _F_FD)
-        if is_fd and not self._fd:
+        if flags & F_FD and not self._fd:
             return None
-        remote = bool(flags & _F_REMOTE)
-        return can.Message(
-            timestamp=time.monotonic_ns() / 1e9,
-            arbitration_id=arb,
-            is_extended_id=bool(flags & _F_EXTENDED),
-            is_remote_frame=remote,
-            is_error_frame=bool(flags & _F_ERROR),
-            is_fd=is_fd,
-            bitrate_switch=bool(flags & _F_BRS),
-            error_state_indicator=bool(flags & _F_ESI),
-            dlc=length if remote else None,
-            data=None if remote else data[_FRAME.size :],
-            channel=self.channel,
-            is_rx=not own,
-            check=False,
-        )
+        return message_of(flags, length, arb, data[_FRAME.size :], channel=self.channel,
+                          is_rx=not own)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._closed:

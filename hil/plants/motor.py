@@ -149,12 +149,18 @@ class OS4MotorPlant(PlantModel):
         p, u = self.p, self.voltage
         h = dt_s / self.substeps
         w, th = self.omega, self.theta
-        f = motor_derivative
+        # motor_derivative inlined with its constants hoisted (the same expression, so the
+        # same bits; a lockstep step is ~100 µs and the calls were 8 µs of it)
+        tau, lc, drive = p.tau, p.load_coeff, u / (p.k_m * p.tau)
+
+        def f(w: float) -> float:
+            return -w / tau - lc * w * abs(w) + drive
+
         for _ in range(self.substeps):
-            k1 = f(p, w, u)
-            k2 = f(p, w + 0.5 * h * k1, u)
-            k3 = f(p, w + 0.5 * h * k2, u)
-            k4 = f(p, w + h * k3, u)
+            k1 = f(w)
+            k2 = f(w + 0.5 * h * k1)
+            k3 = f(w + 0.5 * h * k2)
+            k4 = f(w + h * k3)
             # θ integrates ω exactly along the same RK4 stages (Simpson on ω)
             th += h * (w + (h / 6.0) * (k1 + k2 + k3))
             w += (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)

@@ -95,6 +95,32 @@ def load_database() -> cantools.database.can.Database:
     return db
 
 
+# A signal of the bit plan: name, start bit, length, signed, raw minimum, raw maximum.
+_PlanSignal = tuple[str, int, int, bool, int, int]
+
+
+def _bit_plan(msg: Any) -> tuple[_PlanSignal, ...] | None:
+    """The shift-and-mask plan of a DBC message, or None when cantools must do it.
+
+    Why by hand: cantools' checked ``encode`` costs about 5 µs per frame here and its decode
+    2 µs; a lockstep step moves several frames through each process, so that was a tenth of the
+    step budget. The plan covers what the shipped protocol uses — little-endian integer
+    signals, factor 1, offset 0, no multiplexing — and gives the same bytes and the same
+    refusals (a test compares both on every frame); any other message keeps using cantools.
+    """
+    if msg.is_multiplexed():
+        return None
+    plan: list[_PlanSignal] = []
+    for sig in msg.signals:
+        if (sig.byte_order != "little_endian" or sig.is_float or sig.scale != 1
+                or sig.offset != 0 or sig.minimum is None or sig.maximum is None
+                or sig.minimum != int(sig.minimum) or sig.maximum != int(sig.maximum)):
+            return None
+        plan.append((sig.name, sig.start, sig.length, sig.is_signed, int(sig.minimum),
+                     int(sig.maximum)))
+    return tuple(plan)
+
+
 class Codec:
     """Encode and decode protocol frames.
 
@@ -105,11 +131,15 @@ class Codec:
         self.db = db if db is not None else load_database()
         self._by_base: dict[int, Any] = {}
         self._by_name: dict[str, Any] = {}
+        self._plans: dict[str, tuple[_PlanSignal, ...]] = {}
         for msg in self.db.messages:
             if msg.frame_id & NODE_MASK:
                 raise ProtocolError(f"DBC message {msg.name}: id {msg.frame_id:#x} has node bits")
             self._by_base[msg.frame_id] = msg
             self._by_name[msg.name] = msg
+            plan = _bit_plan(msg)
+            if plan is not None:
+                self._plans[msg.name] = plan
 
     def seq_mask(self, name: str) -> int:
         """Bit mask of frame ``name``'s ``seq`` signal (0 when it has none)."""
@@ -135,6 +165,17 @@ class Codec:
         """
         fid = self.frame_id(name, node)
         msg = self._by_name[name]
+        plan = self._plans.get(name)
+        if plan is not None and len(signals) == len(plan):
+            raw = 0
+            for sname, start, length, _, lo, hi in plan:
+                v = signals.get(sname)
+                if type(v) is not int or not lo <= v <= hi:
+                    break  # cantools gives the exact refusal (or converts a float)
+                raw |= (v & ((1 << length) - 1)) << start
+            else:
+                return can.Message(arbitration_id=fid, data=raw.to_bytes(msg.length, "little"),
+                                   is_extended_id=False)
         try:
             data = msg.encode(signals, scaling=False, strict=True)
         except (cantools.database.EncodeError, KeyError, ValueError) as exc:
@@ -159,6 +200,19 @@ class Codec:
                 BadReason.BAD_DLC, aid, data,
                 f"{msg.name} needs {msg.length} bytes, got {len(data)}",
             )
+        plan = self._plans.get(msg.name)
+        if plan is not None:
+            raw = int.from_bytes(data, "little")
+            out: dict[str, int] = {}
+            for sname, start, length, signed, lo, hi in plan:
+                v = (raw >> start) & ((1 << length) - 1)
+                if signed and v >> (length - 1):
+                    v -= 1 << length
+                if not lo <= v <= hi:
+                    return BadFrame(BadReason.UNDECODABLE, aid, data,
+                                    f"{msg.name}.{sname}={v} out of range")
+                out[sname] = v
+            return Frame(msg.name, aid & NODE_MASK, out, message.timestamp)
         try:
             signals = msg.decode(data, decode_choices=False, scaling=False)
         except (cantools.database.DecodeError, ValueError) as exc:  # pragma: no cover

@@ -1,0 +1,526 @@
+"""hilmesh: a hub-less inter-process CAN bus on one machine, as a python-can interface plugin.
+
+Registered by the ``can.interface`` entry point ``hilmesh``:
+``can.Bus(interface="hilmesh", channel="NAME")`` joins (or creates) channel ``NAME``; no server
+process is needed.
+
+Why a second transport
+----------------------
+The hilbus hub (:mod:`hil.bus.loopback`) puts a process between every sender and receiver,
+so a lockstep exchange (plant → MCU → plant) costs four process wake-ups instead of two, plus
+the hub's own CPU time per frame (about 30 µs of its 70 µs per 1 kHz step, measured). Here
+every bus writes each frame straight into every peer's receive queue; no third process wakes.
+
+Design
+------
+A channel is a directory ``<runtime dir>/hilmesh-<uid>/<channel>/`` (see
+:func:`hil.bus.loopback.channel_dir`) holding:
+
+- ``lock``: one ``flock`` for the whole channel;
+- ``registry``: a small memory-mapped table — a header (generation, global sequence number)
+  and one slot per member (its PID, a random token, its filters and its drop counter);
+- ``m-<slot>-<token>.fifo``: each member's receive queue, a named pipe (FIFO) grown to 1 MiB
+  (``F_SETPIPE_SZ``; about 32,000 classic frames).
+
+**Send**: under the channel lock the sender takes the next global sequence number and writes the
+frame record (at most 88 bytes, well under ``PIPE_BUF``, so the kernel writes it whole or not at
+all) to the FIFO of every member whose filters accept it — its own too, with
+``receive_own_messages``. All writes of one frame happen inside the lock, so **every receiver
+sees the frames in the same total order**, as bus arbitration gives: lockstep runs are
+deterministic.
+
+**No silent loss**: the writes never block (a slow receiver does not stall the bus, as a CAN
+controller with a full RX FIFO does not). A frame that does not fit in a member's FIFO is
+dropped *for that member* and counted in its slot: :attr:`MeshBus.dropped`. A member whose
+process died (its FIFO has no reader: ``EPIPE``/``ENXIO``) is removed by the next sender.
+
+**Filters** are published in the member's slot, so senders skip members that would drop the
+frame — a process is never woken for a frame it does not want. python-can's software filter
+still runs on receive (covers frames written before a filter change).
+
+Why by hand: no library offers an inter-process CAN bus with a global order and counted
+drops; python-can's ``virtual`` bus is in-process only and has no global order across
+concurrent senders (see the contract tests).
+
+Only files in the channel directory are used; nothing touches the network.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import mmap
+import os
+import secrets
+import select
+import stat
+import struct
+import threading
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import can
+from can import CanProtocol
+
+from hil.bus.loopback import channel_dir
+from hil.bus.wire import F_EXTENDED, F_FD, F_REMOTE, flags_of, message_of, payload_of
+from hil.errors import ConfigError
+
+__all__ = ["MAX_MEMBERS", "MeshBus", "MeshChannel"]
+
+#: Members per channel.
+MAX_MEMBERS = 64
+#: Filters a member can publish to senders (more: senders send everything, the bus filters).
+MAX_FILTERS = 16
+#: Requested FIFO size, bytes (the kernel's ``pipe-max-size`` caps it; 1 MiB by default).
+FIFO_BYTES = 1 << 20
+
+_MAGIC = b"HMSH"
+_VERSION = 1
+# registry header: magic, version, generation (bumped on every membership or filter change),
+# last global sequence number
+_HEADER = struct.Struct("<4sIQQ")
+_HEADER_SIZE = 64
+_GEN_OFFSET = 8
+_SEQ_OFFSET = 16
+_U64 = struct.Struct("<Q")
+# slot: state (0 free, 1 member), number of filters, pid, token, frames dropped for it
+_SLOT = struct.Struct("<BBxxIQQ")
+_SLOT_SIZE = 256
+_DROPS_OFFSET = 16  # within a slot
+_FILTER = struct.Struct("<IIB3x")  # can_id, can_mask, 0 both / 1 standard / 2 extended
+_FILTERS_OFFSET = 32
+_REGISTRY_SIZE = _HEADER_SIZE + MAX_MEMBERS * _SLOT_SIZE
+# frame record: flags, length field, sender slot, pad, arbitration id, global seq, sender's
+# monotonic time (ns); then the data bytes (0..64; none for remote frames)
+_REC = struct.Struct("<BBBxIQq")
+_READ_BYTES = 1 << 16
+_FOREVER_S = 3600.0
+
+_Filters = tuple[tuple[int, int, int], ...] | None
+
+
+def _accepts(filters: _Filters, arb: int, flags: int) -> bool:
+    if filters is None:
+        return True
+    ext = 2 if flags & F_EXTENDED else 1
+    return any(arb & mask == can_id & mask and (want == 0 or want == ext)
+               for can_id, mask, want in filters)
+
+
+class _Peer:
+    __slots__ = ("fd", "filters", "slot", "token")
+
+    def __init__(self, slot: int, token: int, fd: int, filters: _Filters) -> None:
+        self.slot, self.token, self.fd, self.filters = slot, token, fd, filters
+
+
+class MeshBus(can.BusABC):
+    """A python-can bus on a hilmesh channel (created by the first member; see module doc).
+
+    :param channel: channel name (1–64 of ``[A-Za-z0-9_.-]``).
+    :param receive_own_messages: also receive the frames this bus sends (``is_rx=False``), in
+        their place in the global order.
+    :param fd: accept CAN FD frames (64 data bytes); the channel always carries them.
+    :param runtime_dir: base directory of the channel (see :func:`channel_dir`).
+    :raises can.CanInitializationError: bad channel name, channel full, or the channel's
+        files cannot be created.
+    """
+
+    def __init__(
+        self,
+        channel: Any = "hil",
+        can_filters: can.typechecking.CanFilters | None = None,
+        *,
+        receive_own_messages: bool = False,
+        fd: bool = True,
+        runtime_dir: str | os.PathLike[str] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        name = str(channel)
+        try:
+            self._dir = channel_dir(name, runtime_dir, kind="hilmesh")
+        except ConfigError as exc:
+            raise can.CanInitializationError(str(exc)) from exc
+        self.channel = name
+        self.channel_info = f"hilmesh channel {name} ({self._dir})"
+        self.receive_own_messages = receive_own_messages
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._fd = fd
+        #: Global sequence number of the last frame this bus received (1, 2, ... per channel).
+        self.last_seq = 0
+        self._closed = False
+        self._tx_lock = threading.Lock()  # flock is per open file: threads need their own
+        self._peers: list[_Peer] = []
+        self._gen = -1
+        self._buf = b""
+        self._pos = 0
+        self._lock_fd = self._rfd = self._wfd = -1
+        self._mm: mmap.mmap | None = None
+        self._fifo = ""
+        try:
+            self._join()
+        except OSError as exc:
+            self._release()
+            raise can.CanInitializationError(
+                f"hilmesh: cannot join channel {name!r} ({self._dir}): {exc}",
+                error_code=exc.errno,
+            ) from exc
+        except BaseException:
+            self._release()
+            raise
+        super().__init__(channel=name, can_filters=can_filters, **kwargs)
+
+    # --- membership ---------------------------------------------------------------------
+    def _join(self) -> None:
+        self._dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+        self._lock_fd = os.open(self._dir / "lock", os.O_RDWR | os.O_CREAT, 0o600)
+        with self._channel_locked():
+            reg = os.open(self._dir / "registry", os.O_RDWR | os.O_CREAT, 0o600)
+            try:
+                if os.fstat(reg).st_size < _REGISTRY_SIZE:
+                    os.ftruncate(reg, _REGISTRY_SIZE)
+                    os.pwrite(reg, _HEADER.pack(_MAGIC, _VERSION, 0, 0), 0)
+                self._mm = mmap.mmap(reg, _REGISTRY_SIZE)
+            finally:
+                os.close(reg)
+            magic, version, _, _ = _HEADER.unpack_from(self._mm, 0)
+            if magic != _MAGIC or version != _VERSION:
+                raise can.CanInitializationError(
+                    f"hilmesh: {self._dir / 'registry'} is not a version-{_VERSION} registry"
+                )
+            slot = self._free_slot()
+            self._token = secrets.randbits(63)
+            self._slot = slot
+            self._fifo = str(self._dir / f"m-{slot:02d}-{self._token:016x}.fifo")
+            os.mkfifo(self._fifo, 0o600)
+            self._rfd = os.open(self._fifo, os.O_RDONLY | os.O_NONBLOCK)
+            # our own writer: the FIFO never reads as closed, and it carries our own echo
+            self._wfd = os.open(self._fifo, os.O_WRONLY | os.O_NONBLOCK)
+            _grow_fifo(self._wfd)
+            mm = self._mm
+            base = _HEADER_SIZE + slot * _SLOT_SIZE
+            mm[base:base + _SLOT_SIZE] = bytes(_SLOT_SIZE)
+            _SLOT.pack_into(mm, base, 1, 0, os.getpid(), self._token, 0)
+            self._bump()
+            self.last_seq = _U64.unpack_from(mm, _SEQ_OFFSET)[0]
+
+    def _free_slot(self) -> int:
+        """A free slot (reaping members whose process is gone when the table is full)."""
+        assert self._mm is not None
+        for reap in (False, True):
+            for slot in range(MAX_MEMBERS):
+                state, _, _pid, token, _ = _SLOT.unpack_from(self._mm,
+                                                            _HEADER_SIZE + slot * _SLOT_SIZE)
+                if state == 0:
+                    return slot
+                if reap and not _alive(self._dir, slot, token):
+                    self._vacate(slot, token)
+                    return slot
+        raise can.CanInitializationError(
+            f"hilmesh channel {self.channel!r} is full ({MAX_MEMBERS} members)"
+        )
+
+    def _vacate(self, slot: int, token: int) -> None:
+        """Free ``slot`` if ``token`` still owns it (channel lock held)."""
+        assert self._mm is not None
+        base = _HEADER_SIZE + slot * _SLOT_SIZE
+        state, _, _, cur, _ = _SLOT.unpack_from(self._mm, base)
+        if state and cur == token:
+            self._mm[base] = 0
+            self._bump()
+        with contextlib.suppress(OSError):
+            os.unlink(self._dir / f"m-{slot:02d}-{token:016x}.fifo")
+
+    def _bump(self) -> None:
+        assert self._mm is not None
+        gen = _U64.unpack_from(self._mm, _GEN_OFFSET)[0] + 1
+        _U64.pack_into(self._mm, _GEN_OFFSET, gen)
+
+    @contextlib.contextmanager
+    def _channel_locked(self) -> Any:
+        with self._tx_lock:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+
+    def _refresh(self) -> None:
+        """Re-read the member table after a change (channel lock held)."""
+        mm = self._mm
+        assert mm is not None
+        old = {(p.slot, p.token): p for p in self._peers}
+        peers: list[_Peer] = []
+        for slot in range(MAX_MEMBERS):
+            base = _HEADER_SIZE + slot * _SLOT_SIZE
+            state, nfilt, _, token, _ = _SLOT.unpack_from(mm, base)
+            if not state or (slot == self._slot and not self.receive_own_messages):
+                continue
+            filters: _Filters = None
+            if 0 < nfilt <= MAX_FILTERS:
+                filters = tuple(_FILTER.unpack_from(mm, base + _FILTERS_OFFSET + i * _FILTER.size)
+                                for i in range(nfilt))
+            peer = old.pop((slot, token), None)
+            if peer is None:
+                if slot == self._slot:
+                    fd = os.dup(self._wfd)
+                else:
+                    try:
+                        fd = os.open(self._dir / f"m-{slot:02d}-{token:016x}.fifo",
+                                     os.O_WRONLY | os.O_NONBLOCK)
+                    except OSError:  # ENXIO (no reader) / ENOENT: that member is gone
+                        self._vacate(slot, token)
+                        continue
+                peer = _Peer(slot, token, fd, filters)
+            peer.filters = filters
+            peers.append(peer)
+        for gone in old.values():
+            os.close(gone.fd)
+        self._peers = peers
+        self._gen = _U64.unpack_from(mm, _GEN_OFFSET)[0]
+
+    @property
+    def dropped(self) -> int:
+        """Frames this bus lost because its FIFO was full (counted by the senders)."""
+        if self._mm is None:
+            return 0
+        return int(_U64.unpack_from(self._mm, _HEADER_SIZE + self._slot * _SLOT_SIZE
+                                    + _DROPS_OFFSET)[0])
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """Publish ``filters`` so senders skip frames this bus would drop."""
+        if self._closed or self._mm is None:
+            return
+        items = list(filters or ())
+        if len(items) > MAX_FILTERS:
+            items = []  # senders send everything; python-can's software filter does the rest
+        with self._channel_locked():
+            base = _HEADER_SIZE + self._slot * _SLOT_SIZE
+            for i, f in enumerate(items):
+                want = 0 if "extended" not in f else (2 if f.get("extended") else 1)
+                _FILTER.pack_into(self._mm, base + _FILTERS_OFFSET + i * _FILTER.size,
+                                  int(f["can_id"]) & 0xFFFFFFFF, int(f["can_mask"]) & 0xFFFFFFFF,
+                                  want)
+            self._mm[base + 1] = len(items)
+            self._bump()
+
+    # --- data ---------------------------------------------------------------------------
+    def fileno(self) -> int:
+        """The receiving FIFO's descriptor (for :class:`can.Notifier` / asyncio)."""
+        return self._rfd
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` to every member of the channel; never blocks (``timeout`` unused: a
+        member whose FIFO is full loses the frame, counted in its :attr:`dropped`).
+
+        :raises can.CanOperationError: the bus is shut down, or the frame is invalid (FD frame
+            on a non-FD bus, too many data bytes).
+        """
+        if self._closed:
+            raise can.CanOperationError("hilmesh bus is shut down")
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError("CAN FD frame on a bus opened with fd=False")
+        try:
+            data, length = payload_of(msg)
+        except ValueError as exc:
+            raise can.CanOperationError(str(exc)) from exc
+        flags = flags_of(msg)
+        arb = msg.arbitration_id
+        mm = self._mm
+        assert mm is not None
+        with self._tx_lock:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX)
+            try:
+                if _U64.unpack_from(mm, _GEN_OFFSET)[0] != self._gen:
+                    self._refresh()
+                seq = _U64.unpack_from(mm, _SEQ_OFFSET)[0] + 1
+                _U64.pack_into(mm, _SEQ_OFFSET, seq)
+                rec = _REC.pack(flags, length, self._slot, arb, seq, time.monotonic_ns()) + data
+                dead: list[_Peer] = []
+                for peer in self._peers:
+                    if peer.filters is not None and not _accepts(peer.filters, arb, flags):
+                        continue
+                    try:
+                        os.write(peer.fd, rec)
+                    except BlockingIOError:  # that member's FIFO is full: its loss, counted
+                        off = _HEADER_SIZE + peer.slot * _SLOT_SIZE + _DROPS_OFFSET
+                        _U64.pack_into(mm, off, _U64.unpack_from(mm, off)[0] + 1)
+                    except OSError as exc:
+                        if exc.errno != errno.EPIPE:
+                            raise can.CanOperationError(
+                                f"hilmesh send failed: {exc}", error_code=exc.errno) from exc
+                        dead.append(peer)  # no reader: that process is gone
+                for peer in dead:
+                    self._vacate(peer.slot, peer.token)
+            finally:
+                fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._closed:
+            raise can.CanOperationError("hilmesh bus is shut down")
+        deadline = None if timeout is None else time.monotonic_ns() + int(timeout * 1e9)
+        while True:
+            buf, pos = self._buf, self._pos
+            if len(buf) - pos >= _REC.size:
+                flags, length, sender, arb, seq, _ = _REC.unpack_from(buf, pos)
+                n = 0 if flags & F_REMOTE else length  # remote frame: no data bytes
+                end = pos + _REC.size + n
+                if end <= len(buf):
+                    self._pos = end
+                    self.last_seq = seq
+                    if flags & F_FD and not self._fd:
+                        continue
+                    own = sender == self._slot
+                    return message_of(flags, length, arb, buf[pos + _REC.size:end],
+                                      channel=self.channel, is_rx=not own), False
+            try:
+                chunk = os.read(self._rfd, _READ_BYTES)
+            except BlockingIOError:
+                if deadline is None:
+                    left = _FOREVER_S
+                else:
+                    left = (deadline - time.monotonic_ns()) / 1e9
+                    if left <= 0:
+                        return None, False
+                try:
+                    select.select([self._rfd], [], [], left)
+                except (OSError, ValueError) as exc:
+                    raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc
+            # a read may end inside a record (the pipe holds more than one read): keep the rest
+            self._buf = buf[pos:] + chunk if pos < len(buf) else chunk
+            self._pos = 0
+
+    # --- closing --------------------------------------------------------------------------
+    def _release(self) -> None:
+        for p in self._peers:
+            os.close(p.fd)
+        self._peers = []
+        for fd in (self._rfd, self._wfd):
+            if fd >= 0:
+                os.close(fd)
+        self._rfd = self._wfd = -1
+        if self._fifo:
+            with contextlib.suppress(OSError):
+                os.unlink(self._fifo)
+        if self._mm is not None:
+            self._mm.close()
+            self._mm = None
+        if self._lock_fd >= 0:
+            os.close(self._lock_fd)
+            self._lock_fd = -1
+
+    def shutdown(self) -> None:
+        """Leave the channel and close every descriptor. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._mm is not None:
+            with self._channel_locked():
+                self._vacate(self._slot, self._token)
+        self._release()
+        super().shutdown()
+
+
+def _grow_fifo(fd: int) -> None:
+    """Grow a FIFO towards :data:`FIFO_BYTES` (as far as ``pipe-max-size`` allows)."""
+    size = FIFO_BYTES
+    while size >= 1 << 16:
+        try:
+            fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+            return
+        except OSError:
+            size //= 2
+
+
+def _alive(directory: Path, slot: int, token: int) -> bool:
+    """True when member ``slot``/``token`` still reads its FIFO."""
+    return _alive_path(directory / f"m-{slot:02d}-{token:016x}.fifo")
+
+
+class MeshChannel:
+    """A fresh hilmesh channel for one run: its name, connection string and clean-up.
+
+    No process is started (members create the channel); :meth:`close` removes the channel's
+    files once every member has left. A context manager.
+
+    :param channel: channel name; default a fresh ``hil-<random>``.
+    :param runtime_dir: base directory (see :func:`channel_dir`).
+    """
+
+    pid: int | None = None  # no server process (the orchestrator's interface with HubProcess)
+
+    def __init__(self, channel: str | None = None, *,
+                 runtime_dir: str | os.PathLike[str] | None = None) -> None:
+        self.channel = channel or f"hil-{secrets.token_hex(4)}"
+        self.dir = channel_dir(self.channel, runtime_dir, kind="hilmesh")  # validates the name
+        self.runtime_dir = str(runtime_dir) if runtime_dir is not None else None
+        self.conn = f"hilmesh:{self.channel}"
+        if self.runtime_dir is not None:
+            self.conn += f"?runtime_dir={self.runtime_dir}"
+
+    def start(self) -> MeshChannel:
+        """Nothing to start (kept for symmetry with the hub and relay); returns self."""
+        return self
+
+    def members(self) -> list[tuple[int, int]]:
+        """``(slot, pid)`` of every registered member (members that died stay listed until a
+        sender notices; see the module doc)."""
+        try:
+            raw = (self.dir / "registry").read_bytes()
+        except FileNotFoundError:
+            return []
+        out = []
+        for slot in range(MAX_MEMBERS):
+            base = _HEADER_SIZE + slot * _SLOT_SIZE
+            if len(raw) >= base + _SLOT.size:
+                state, _, pid, _, _ = _SLOT.unpack_from(raw, base)
+                if state:
+                    out.append((slot, pid))
+        return out
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``can.Bus`` to join this channel."""
+        kw: dict[str, Any] = {"interface": "hilmesh", "channel": self.channel}
+        if self.runtime_dir is not None:
+            kw["runtime_dir"] = self.runtime_dir
+        return kw
+
+    def close(self) -> None:
+        """Remove the channel's files when no live member is left. Idempotent."""
+        d = self.dir
+        if not d.is_dir():
+            return
+        if any(p.name.endswith(".fifo") and _alive_path(p) for p in d.iterdir()):
+            return
+        for p in d.iterdir():
+            with contextlib.suppress(OSError):
+                p.unlink()
+        with contextlib.suppress(OSError):
+            d.rmdir()
+
+    def __enter__(self) -> MeshChannel:
+        return self.start()
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def _alive_path(path: Path) -> bool:
+    """True when ``path`` is a FIFO that some process reads."""
+    try:
+        if not stat.S_ISFIFO(os.stat(path).st_mode):
+            return False
+        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+    except OSError:  # ENXIO: no reader
+        return False
+    os.close(fd)
+    return True

@@ -1,0 +1,66 @@
+"""Frame flags shared by hilgate's own transports (hilbus hub, hilmesh): message ⇄ bits.
+
+Both transports carry a python-can :class:`can.Message` as a small binary header (flags, data
+length, arbitration ID, ...) plus the data bytes; this module holds the part they share.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+
+__all__ = ["F_BRS", "F_ERROR", "F_ESI", "F_EXTENDED", "F_FD", "F_REMOTE", "flags_of",
+           "message_of", "payload_of"]
+
+F_EXTENDED = 0x01
+F_REMOTE = 0x02
+F_ERROR = 0x04
+F_FD = 0x08
+F_BRS = 0x10
+F_ESI = 0x20
+
+
+def flags_of(msg: can.Message) -> int:
+    """The flag bits of ``msg``."""
+    return (
+        (F_EXTENDED if msg.is_extended_id else 0)
+        | (F_REMOTE if msg.is_remote_frame else 0)
+        | (F_ERROR if msg.is_error_frame else 0)
+        | (F_FD if msg.is_fd else 0)
+        | (F_BRS if msg.bitrate_switch else 0)
+        | (F_ESI if msg.error_state_indicator else 0)
+    )
+
+
+def payload_of(msg: can.Message) -> tuple[bytes, int]:
+    """``(data bytes, length field)`` of ``msg``: the length is the DLC of a remote frame.
+
+    :raises ValueError: more data bytes than the frame type allows (8, or 64 for CAN FD).
+    """
+    data = bytes(msg.data) if msg.data is not None else b""
+    limit = 64 if msg.is_fd else 8
+    if len(data) > limit:
+        raise ValueError(f"{len(data)} data bytes exceed the {limit}-byte limit of this frame")
+    return data, (msg.dlc if msg.is_remote_frame else len(data))
+
+
+def message_of(flags: int, length: int, arb: int, data: bytes, *, channel: str,
+               is_rx: bool) -> can.Message:
+    """A received :class:`can.Message` (timestamp: now on the monotonic clock, s)."""
+    remote = bool(flags & F_REMOTE)
+    return can.Message(
+        timestamp=time.monotonic_ns() / 1e9,
+        arbitration_id=arb,
+        is_extended_id=bool(flags & F_EXTENDED),
+        is_remote_frame=remote,
+        is_error_frame=bool(flags & F_ERROR),
+        is_fd=bool(flags & F_FD),
+        bitrate_switch=bool(flags & F_BRS),
+        error_state_indicator=bool(flags & F_ESI),
+        dlc=length if remote else None,
+        data=None if remote else data,
+        channel=channel,
+        is_rx=is_rx,
+        check=False,
+    )
