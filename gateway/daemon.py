@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import select
@@ -23,6 +24,12 @@ from hil.errors import ConfigError
 __all__ = ["Gateway", "main_gateway", "signing_config"]
 
 log = logging.getLogger(__name__)
+
+#: Lockstep: after draining CAN frames, wait this long (s) for more before the next pass,
+#: unless MAVLink traffic arrives or an extension waits for CAN answers. At 10x real time a
+#: 1 kHz rig sends ~20 frames per ms; taking them one wake-up each cost the gateway about
+#: as much CPU as the whole plant.
+BATCH_PAUSE_S = 0.0005
 
 
 class Gateway:
@@ -62,6 +69,7 @@ class Gateway:
             self.can.bus.shutdown()
             raise
         self._stop = False
+        self.lockstep = lockstep
 
     def stop(self, *_: object) -> None:
         """End the loop."""
@@ -83,9 +91,16 @@ class Gateway:
             bus_fd = None
         if bus_fd is not None and bus_fd < 0:
             bus_fd = None
+        batch = self.lockstep
         while not self._stop:
             got = self.can.drain(256)
             handled = self.mav.poll()
+            if got and batch and not handled and not self._waiting_for_can():
+                # lockstep: let CAN frames gather (one wake-up per batch, not per frame);
+                # a MAVLink packet still ends the wait at once
+                with contextlib.suppress(OSError, ValueError):
+                    select.select(self.mav.router.fds(), [], [], BATCH_PAUSE_S)
+                continue
             if got or handled:
                 continue
             if bus_fd is None:
@@ -96,6 +111,9 @@ class Gateway:
                 select.select(fds, [], [], 0.002)
             except (OSError, ValueError):  # a link closed under us: next pass reopens
                 time.sleep(0.001)
+
+    def _waiting_for_can(self) -> bool:
+        return any(ext.waiting_for_can() for ext in self.mav.extensions)
 
     def close(self) -> None:
         """Close both sides (idempotent)."""

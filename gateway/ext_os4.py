@@ -122,6 +122,9 @@ class OS4Extension(GatewayExtension):
                 p.pwm.add(frame.node)
                 self._advance()
 
+    def waiting_for_can(self) -> bool:
+        return self._pending is not None  # a HIL_SENSOR cascade in flight
+
     # --- MAVLink side -------------------------------------------------------------------------
     def on_command(self, msg: Any) -> int | None:
         if msg.command != mav.MAV_CMD_SET_MESSAGE_INTERVAL:

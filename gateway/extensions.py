@@ -66,6 +66,11 @@ class GatewayExtension:
     def periodic(self, now: float) -> None:
         """Called every loop pass with the monotonic time, s."""
 
+    def waiting_for_can(self) -> bool:
+        """True while this extension waits for CAN frames to answer MAVLink (the gateway
+        then takes frames as they come instead of in batches)."""
+        return False
+
 
 def load_extensions(svc: MavlinkService, names: list[str] | None = None) -> list[GatewayExtension]:
     """Instantiate the extensions ``names`` (default: all whose module exists)."""

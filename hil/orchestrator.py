@@ -97,34 +97,48 @@ class BusLogger:
         self._t0 = time.monotonic_ns()
         self.recording = True
 
+    #: Lockstep: pause after draining the bus, s. Frames then arrive in batches, one wake-up
+    #: for dozens of frames instead of one each (the logger stamps by step, not by time, and a
+    #: hilmesh FIFO holds ~30,000 frames); real time never pauses.
+    BATCH_PAUSE_S = 0.001
+
     def _run(self) -> None:
+        recv = self.bus.recv
         while not self._stop.is_set():
-            msg = self.bus.recv(timeout=0.05)
+            msg = recv(timeout=0.05)
             if msg is None:
                 continue
-            aid = msg.arbitration_id
             with self._cond:
-                status = None
-                if aid & ~0xF in self._seq_bases and len(msg.data) >= 2:
-                    seq = msg.data[0] | msg.data[1] << 8
-                    delta = (seq - self.step) & 0xFFFF  # unwrap the 16-bit sequence number
-                    self.step += delta if delta < 0x8000 else delta - 0x10000
-                elif aid == self._status_id and len(msg.data) >= 5:
-                    self.step = int.from_bytes(bytes(msg.data[1:5]), "little")
-                    status = (msg.data[0], self.step)
-                elif aid & ~0xF == self._node_status_base and len(msg.data) >= 1:
-                    self.node_status[aid & 0xF] = (msg.data[0] & 0xF, msg.data[0] >> 4)
-                if status is not None and bytes(msg.data) == self._last_status_data:
-                    continue  # a paused plant's liveness repeat: keep the first only
-                if status is not None:
-                    self._last_status_data = bytes(msg.data)
-                if self.recording:
-                    t = self.step * self.period_s if self.lockstep else (
-                        (time.monotonic_ns() - self._t0) / 1e9)
-                    self.frames.append(LoggedFrame(round(t, 9), self.step, msg))
-                if status is not None:
-                    self.sim_status = status
-                    self._cond.notify_all()
+                while msg is not None:
+                    self._take(msg)
+                    msg = recv(timeout=0.0)
+            if self.lockstep:
+                self._stop.wait(self.BATCH_PAUSE_S)
+
+    def _take(self, msg: can.Message) -> None:
+        """Account for one frame (the condition's lock is held)."""
+        aid = msg.arbitration_id
+        status = None
+        if aid & ~0xF in self._seq_bases and len(msg.data) >= 2:
+            seq = msg.data[0] | msg.data[1] << 8
+            delta = (seq - self.step) & 0xFFFF  # unwrap the 16-bit sequence number
+            self.step += delta if delta < 0x8000 else delta - 0x10000
+        elif aid == self._status_id and len(msg.data) >= 5:
+            self.step = int.from_bytes(bytes(msg.data[1:5]), "little")
+            status = (msg.data[0], self.step)
+        elif aid & ~0xF == self._node_status_base and len(msg.data) >= 1:
+            self.node_status[aid & 0xF] = (msg.data[0] & 0xF, msg.data[0] >> 4)
+        if status is not None and bytes(msg.data) == self._last_status_data:
+            return  # a paused plant's liveness repeat: keep the first only
+        if status is not None:
+            self._last_status_data = bytes(msg.data)
+        if self.recording:
+            t = self.step * self.period_s if self.lockstep else (
+                (time.monotonic_ns() - self._t0) / 1e9)
+            self.frames.append(LoggedFrame(round(t, 9), self.step, msg))
+        if status is not None:
+            self.sim_status = status
+            self._cond.notify_all()
 
     def stop_recording_at(self, step: int, timeout_s: float = 5.0) -> None:
         """Stop recording once this logger has seen the plant pause at ``step`` (so the log

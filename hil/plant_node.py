@@ -21,7 +21,7 @@ import signal
 import time
 from pathlib import Path
 from types import FrameType
-from typing import IO
+from typing import IO, Any
 
 import can
 from can.typechecking import CanFilter
@@ -54,6 +54,7 @@ class SimState:
 
 
 FREE_RUN = 0xFFFFFFFF
+RECORD_BLOCK = 1000  # plant.csv rows written per block
 PAUSED_HEARTBEAT_S = 0.1
 
 
@@ -89,7 +90,9 @@ class PlantRunner:
         self._latency_path = latency_log
         self._latency: list[tuple[str, str, int, int, int]] = []  # dir, frame, node, seq, ns
         self._record_file: IO[str] | None = None
-        self._writer: csv.writer | None = None  # type: ignore[valid-type]
+        self._writer: Any = None  # a csv.writer
+        self._fields: list[str] = []
+        self._rows: list[list[Any]] = []
         self._ctl_id = self.codec.frame_id("SIM_CONTROL", 0)
         names = {name for name, _ in model.actuator_keys()} | set(model.barrier_frames())
         self._masks = {name: self.codec.seq_mask(name) for name in names}
@@ -125,12 +128,23 @@ class PlantRunner:
     def _record(self) -> None:
         if self._record_path is None:
             return
-        row = {"step": self.step, "t": round(self.step * self.period_s, 9), **self.model.truth()}
+        truth = self.model.truth()
         if self._writer is None:
             self._record_file = open(self._record_path, "w", newline="")  # noqa: SIM115
-            self._writer = csv.DictWriter(self._record_file, fieldnames=list(row))
-            self._writer.writeheader()
-        self._writer.writerow(row)
+            self._writer = csv.writer(self._record_file)
+            self._fields = list(truth)
+            self._writer.writerow(["step", "t", *self._fields])
+        # rows go out in blocks: one csv call per RECORD_BLOCK steps (a lockstep step is
+        # ~100 µs, and a DictWriter row cost ~6 µs of it)
+        self._rows.append([self.step, round(self.step * self.period_s, 9),
+                           *[truth[k] for k in self._fields]])
+        if len(self._rows) >= RECORD_BLOCK:
+            self._flush_rows()
+
+    def _flush_rows(self) -> None:
+        if self._writer is not None and self._rows:
+            self._writer.writerows(self._rows)
+        self._rows = []
 
     def _handle(self, msg: can.Message) -> Frame | None:
         f = self.codec.decode(msg)
@@ -240,6 +254,7 @@ class PlantRunner:
                 w.writerows(self._latency)
             self._latency = []
         if self._record_file is not None:
+            self._flush_rows()
             self._record_file.close()
             self._record_file = None
         self.bus.shutdown()
