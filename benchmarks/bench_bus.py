@@ -1,10 +1,10 @@
 """Bus transports compared: round trip p50/p99 (µs) and throughput to loss (frames/s).
 
-Runs ``hil bench bus`` against ``virtual`` (in-process), ``remote`` (python-can-remote relay)
-and ``hilbus`` (hilgate's hub), each ``--runs`` times, and prints one JSON document with the
-median of the runs per transport (and every run's figures)::
+Runs ``hil bench bus`` against ``virtual`` (in-process), ``remote`` (python-can-remote relay),
+``hilbus`` (hilgate's hub) and ``hilmesh`` (hilgate's hub-less bus), each ``--runs`` times, and
+prints one JSON document with the median of the runs per transport (and every run's figures)::
 
-    python benchmarks/bench_bus.py [--runs 5] [--count 3000] [--transports virtual,hilbus]
+    python benchmarks/bench_bus.py [--runs 5] [--count 3000] [--transports virtual,hilbus,hilmesh]
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ def _conn(kind: str) -> tuple[str, bool]:
         return f"remote:ws://127.0.0.1:{free_port()}/", True
     if kind == "hilbus":
         return f"hilbus:bench-{tag}", True
+    if kind == "hilmesh":
+        return f"hilmesh:bench-{tag}", True
     raise SystemExit(f"error: unknown transport {kind!r}")
 
 
@@ -61,7 +63,7 @@ def main() -> int:
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--count", type=int, default=3000, help="round trips per run")
     p.add_argument("--step-seconds", type=float, default=0.5)
-    p.add_argument("--transports", default="virtual,remote,hilbus")
+    p.add_argument("--transports", default="virtual,remote,hilbus,hilmesh")
     args = p.parse_args()
     out: dict[str, Any] = {"runs": args.runs, "count": args.count, "transports": {}}
     for kind in [k.strip() for k in args.transports.split(",") if k.strip()]:

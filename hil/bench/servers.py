@@ -73,7 +73,8 @@ class ChildRelay:
 
 def start_server(conn: str) -> Server:
     """Start what ``conn`` needs: ``hilbus:NAME`` → a hub; ``remote:ws://127.0.0.1:PORT/`` →
-    a relay on that port.
+    a relay on that port; ``hilmesh:NAME`` → nothing (members create the channel; its files
+    are removed at close).
 
     :raises ConfigError: the scheme has no server to start, or the relay is not on loopback.
     :raises BusError: the server could not start.
@@ -84,6 +85,10 @@ def start_server(conn: str) -> Server:
         hub = HubProcess(spec.channel, runtime_dir=runtime_dir).start()
         hub.conn = conn
         return hub
+    if spec.interface == "hilmesh":
+        mesh = MeshChannel(spec.channel, runtime_dir=spec.options.get("runtime_dir"))
+        mesh.conn = conn
+        return mesh
     if spec.interface == "remote":
         url = urllib.parse.urlparse(spec.channel)
         if url.hostname not in ("127.0.0.1", "localhost") or url.port is None:
