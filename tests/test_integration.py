@@ -1,7 +1,7 @@
-"""End to end, as separate OS processes over the python-can-remote relay.
+"""End to end, as separate OS processes on the default bus (hilmesh without vcan0).
 
-These run the real ``hil`` command: relay, plant, MCU and gateway processes, the orchestrator as
-the MAVLink ground station.
+These run the real ``hil`` command: plant, MCU and gateway processes (and a hub or relay where a
+test asks for one), the orchestrator as the MAVLink ground station.
 """
 
 from __future__ import annotations
@@ -75,8 +75,21 @@ def test_lockstep_runs_are_identical(lockstep_runs: list[Path]) -> None:
     a, b = lockstep_runs
     for name in ("can.log", "timeseries.csv"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    run = json.loads((a / "metrics.json").read_text())["run"]
+    assert run["bus"].startswith(("hilmesh:", "socketcan:"))  # the default bus
+    assert "cpu_placement" in run
     assert (a / "report.png").stat().st_size > 10_000
     assert (a / "gateway.tlog").stat().st_size > 0
+
+
+def test_lockstep_log_is_the_same_on_the_hub(lockstep_runs: list[Path],
+                                             tmp_path: Path) -> None:
+    """hilmesh and the hilbus hub give the same global order, hence the same log."""
+    r = hil("run", "os4_motor_step", "--lockstep", "--bus", "hub", "--pin", "off",
+            "--out", str(tmp_path), "-q")
+    assert r.returncode == 0, r.stdout + r.stderr
+    for name in ("can.log", "timeseries.csv"):
+        assert (tmp_path / name).read_bytes() == (lockstep_runs[0] / name).read_bytes(), name
 
 
 def test_tlog_is_readable_by_pymavlink(lockstep_runs: list[Path]) -> None:
