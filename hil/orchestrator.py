@@ -231,7 +231,8 @@ class Rig:
         for n in sc.nodes:
             # lockstep: the plant-lost watchdog is wall-clock; 5 s rides out load stalls
             stats = ["--plant-timeout", repr(sc.plant_timeout_s)] if self.lockstep else [
-                "--stats", str(out / f"mcu{n.id}_pacing.json")]
+                "--stats", str(out / f"mcu{n.id}_pacing.json"),
+                *[a for k, v in n.pacing.items() for a in (f"--{k.replace('_', '-')}", str(v))]]
             opts = ["--options", json.dumps(dict(n.options))] if n.options else []
             mcu = self.procs.start(f"mcu{n.id}", ["mcu", "--firmware", n.firmware, "--node",
                                                   str(n.id), "--bus", bus, *rate, *mode, *stats,

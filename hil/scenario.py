@@ -86,11 +86,17 @@ class Step:
 
 @dataclass(frozen=True)
 class NodeSpec:
-    """An MCU node: ID, firmware name, firmware options."""
+    """An MCU node: ID, firmware name, firmware options, real-time pacing options."""
 
     id: int
     firmware: str
     options: Mapping[str, Any] = field(default_factory=dict)
+    #: real time only: ``fifo`` (SCHED_FIFO priority 1..99), ``cpu`` (CPU to pin to),
+    #: ``spin_margin_us`` (sleep-then-spin margin, µs); ``hil mcu`` options of the same names
+    pacing: Mapping[str, int] = field(default_factory=dict)
+
+
+_PACING = {"fifo": (1, 99), "cpu": (0, 4095), "spin_margin_us": (0, 100_000)}
 
 
 @dataclass(frozen=True)
@@ -214,8 +220,8 @@ def load_scenario(ref: str | Path) -> Scenario:
         if any(x.id == nid for x in nodes):
             raise ctx.err(n.lines["id"], f"nodes[{i}].id", f"duplicate node id {nid}")
         fw = ctx.get(n, "firmware", str, f"nodes[{i}].")
-        opts = {k: v for k, v in n.items() if k not in ("id", "firmware")}
-        nodes.append(NodeSpec(nid, fw, opts))
+        opts = {k: v for k, v in n.items() if k not in ("id", "firmware", "pacing")}
+        nodes.append(NodeSpec(nid, fw, opts, _pacing(ctx, n, f"nodes[{i}].")))
     if not nodes:
         raise ctx.err(doc.lines["nodes"], "nodes", "at least one node is required")
     steps: list[Step] = []
@@ -298,6 +304,21 @@ def _plain(v: Any) -> Any:
     if isinstance(v, list):
         return [_plain(x) for x in v]
     return v
+
+
+def _pacing(ctx: _Ctx, node: _Map, where: str) -> dict[str, int]:
+    raw = ctx.get(node, "pacing", _Map, where, default=_Map())
+    out: dict[str, int] = {}
+    for key in raw:
+        if key not in _PACING:
+            raise ctx.err(raw.lines[key], f"{where}pacing.{key}",
+                          f"unknown pacing option; known: {', '.join(_PACING)}")
+        v = ctx.get(raw, key, int, f"{where}pacing.")
+        lo, hi = _PACING[key]
+        if not lo <= v <= hi:
+            raise ctx.err(raw.lines[key], f"{where}pacing.{key}", f"must be {lo}..{hi}, got {v}")
+        out[key] = v
+    return out
 
 
 def _pin(ctx: _Ctx, doc: _Map) -> str:

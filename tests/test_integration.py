@@ -180,3 +180,21 @@ def test_up_serves_a_ground_station_and_stops_cleanly(tmp_path: Path) -> None:
     out = subprocess.run(["pgrep", "-f", str(tmp_path / "up")], capture_output=True, text=True)
     assert out.stdout.strip() == "", out.stdout
     assert os.path.exists(tmp_path / "up" / "plant.log")
+
+
+def test_realtime_node_pacing_reaches_the_mcu(tmp_path: Path) -> None:
+    """A scenario node's ``pacing`` becomes ``hil mcu --cpu/--spin-margin-us``; the MCU's own
+    report (its stats file, in metrics.json) says what it got."""
+    text = SCENARIO.read_text().replace(
+        "    firmware: motor_module",
+        "    firmware: motor_module\n    pacing: {cpu: 0, spin_margin_us: 100}")
+    assert "pacing" in text
+    sc = tmp_path / "paced.yaml"
+    sc.write_text(text)
+    out = tmp_path / "run"
+    r = hil("run", str(sc), "--realtime", "--out", str(out), "-q")
+    m = json.loads((out / "metrics.json").read_text())
+    pacing = m["run"]["mcu_pacing"]["node1"]
+    assert pacing["spin_margin_us"] == 100, r.stdout + r.stderr
+    assert pacing["realtime"]["cpus"] == [0]
+    assert pacing["realtime"]["policy"] == "SCHED_OTHER"  # no FIFO asked for

@@ -58,6 +58,12 @@ def test_good(tmp_path: Path) -> None:
         ("    motor_test: {node: 1, percent: 50}", "    command: {command: fly}",
          ":10: timeline[0].command"),
         ("duration_s: 1.0", "duration_s: 1.0\nplant_timeout_s: 0", ":3: plant_timeout_s"),
+        ("    firmware: motor_module", "    firmware: motor_module\n    pacing: {fifo: 120}",
+         ":8: nodes[0].pacing.fifo"),
+        ("    firmware: motor_module", "    firmware: motor_module\n    pacing: {nice: 1}",
+         ":8: nodes[0].pacing.nice"),
+        ("    firmware: motor_module", "    firmware: motor_module\n    pacing: fast",
+         ":8: nodes[0].pacing"),
     ],
 )
 def test_errors_name_line_and_field(tmp_path: Path, old: str, new: str, where: str) -> None:
@@ -65,6 +71,15 @@ def test_errors_name_line_and_field(tmp_path: Path, old: str, new: str, where: s
     with pytest.raises(ConfigError) as e:
         load_scenario(p)
     assert f"{p}{where}" in str(e.value)
+
+
+def test_node_pacing_is_kept_apart_from_firmware_options(tmp_path: Path) -> None:
+    text = GOOD.replace("    firmware: motor_module",
+                        "    firmware: motor_module\n    pacing: {fifo: 80, cpu: 1, "
+                        "spin_margin_us: 150}")
+    sc = load_scenario(write(tmp_path, text))
+    assert sc.nodes[0].pacing == {"fifo": 80, "cpu": 1, "spin_margin_us": 150}
+    assert sc.nodes[0].options == {}
 
 
 def test_yaml_syntax_error_has_line(tmp_path: Path) -> None:
