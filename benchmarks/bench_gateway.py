@@ -12,7 +12,8 @@ message of the route test carries a time stamp).
 * ``route``: a sender process sends CAN_FRAME MAVLink messages (same payload) targeted at
   system 250 to the router's UDP input; the router forwards them to a receiver process on a
   second endpoint. The router is the gateway (``gateway``) and then MAVProxy
-  (``mavproxy.py --master=udpin:A --out=udpout:B``) when installed.
+  (``mavproxy.py --master=udpin:A --out=udpout:B``, with the gateway's 1 MiB UDP receive
+  buffer unless ``--stock-mavproxy``) when installed. ``--only route`` runs this one alone.
 
 Every party is its own process (the gateway's producer thread aside), all on 127.0.0.1.
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -247,8 +249,30 @@ def bench_bridge(rate: float, step_s: float) -> dict[str, Any]:
     return out
 
 
-def bench_route(router: str, rate: float, step_s: float) -> dict[str, Any]:
-    """One step: ``rate`` MAVLink messages/s through ``router`` ('gateway' or 'mavproxy')."""
+#: SO_RCVBUF the gateway's links ask for (gateway.router.Link); MAVProxy gets the same
+ROUTER_RCVBUF = 1 << 20
+
+# MAVProxy as shipped keeps the kernel's default UDP receive buffer (net.core.rmem_default,
+# 208 KiB here), the gateway asks for 1 MiB: on a shared machine the larger buffer rides out
+# a 5x longer stall without loss, which is not forwarding speed. So MAVProxy runs with its
+# UDP sockets given the same SO_RCVBUF, right after pymavlink opens them (as the gateway
+# does); ``--stock-mavproxy`` runs it untouched.
+_MAVPROXY_SAME_RCVBUF = f"""
+import runpy, socket
+from pymavlink import mavutil
+_init = mavutil.mavudp.__init__
+def _init_rcvbuf(self, *args, **kwargs):
+    _init(self, *args, **kwargs)
+    self.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, {ROUTER_RCVBUF})
+mavutil.mavudp.__init__ = _init_rcvbuf
+runpy.run_module("MAVProxy.mavproxy", run_name="__main__", alter_sys=True)
+"""
+
+
+def bench_route(router: str, rate: float, step_s: float, stock_mavproxy: bool = False
+                ) -> dict[str, Any]:
+    """One step: ``rate`` MAVLink messages/s through ``router`` ('gateway' or 'mavproxy';
+    ``stock_mavproxy``: with the kernel's default receive buffer)."""
     ctx = mp.get_context("spawn")
     in_port, rx_port = _free_udp(), _free_udp()
     # spawn + imports (+ MAVProxy's start) + the sender's packing, ~2 s per 50k messages
@@ -269,8 +293,10 @@ def bench_route(router: str, rate: float, step_s: float) -> dict[str, Any]:
         g.start()
         ready.wait(30)
     else:
+        launch = ["-m", "MAVProxy.mavproxy"] if stock_mavproxy else [
+            "-c", _MAVPROXY_SAME_RCVBUF]
         proc = subprocess.Popen(
-            [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpin:127.0.0.1:{in_port}",
+            [sys.executable, *launch, f"--master=udpin:127.0.0.1:{in_port}",
              f"--out=udpout:127.0.0.1:{rx_port}", "--no-state", "--daemon", "--nowait",
              "--default-modules=link"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -294,36 +320,67 @@ def bench_route(router: str, rate: float, step_s: float) -> dict[str, Any]:
     return _summary(sent["sent"], rx, rate)
 
 
-def ramp(run: Any, rates: Sequence[float], step_s: float) -> dict[str, Any]:
+def ramp(run: Any, rates: Sequence[float], step_s: float, *, retries: int = 1,
+         refine: float = 0.1) -> dict[str, Any]:
     """Run the offered rates in order until one clearly saturates.
 
     ``max_lossless_per_s``: the highest step where every message arrived. That alone can hide
     a backlog (queues absorb a short step), so ``max_sustained_per_s`` is the highest rate
     up to which *every* step was lossless with a median latency under 5 ms (not falling
     behind); the ratios use it.
+
+    On a shared machine one stall of a process (another job taking the CPU for 100 ms) loses
+    packets at any rate, so a step that fails is run again, up to ``retries`` times, and passes
+    if a retry passes; every attempt is in ``steps`` (``attempt``). Each router gets the same
+    retries. Then the rates between the sustained step and the first step that failed are
+    bisected (geometric mean, rounded to 500/s) until they are within ``refine`` of each
+    other, so a ratio is not a ratio of the coarse steps.
     """
-    steps = []
+    steps: list[dict[str, Any]] = []
+    passed: dict[float, dict[str, Any]] = {}
     best = 0.0
+
+    def attempt(rate: float) -> dict[str, Any]:
+        nonlocal best
+        for k in range(1 + retries):
+            st: dict[str, Any] = run(rate, step_s)
+            st["attempt"] = k + 1
+            steps.append(st)
+            lossless = st["lost"] == 0 and st["received"] > 0
+            if lossless:
+                best = max(best, rate)
+            if lossless and st["latency_us"]["p50"] < 5000:
+                passed[rate] = st
+                break
+        return st
+
     sustained = 0.0
-    contiguous = True
+    first_fail: float | None = None
     for rate in rates:
-        st = run(rate, step_s)
-        steps.append(st)
-        ok = st["lost"] == 0 and st["received"] > 0
-        if ok:
-            best = rate
-        if contiguous and ok and st["latency_us"]["p50"] < 5000:
-            sustained = rate
-        else:
-            contiguous = False
+        st = attempt(rate)
+        if first_fail is None:
+            if rate in passed:
+                sustained = rate
+            else:
+                first_fail = rate
         if st["lost"] > 0.05 * st["sent"]:
             break  # clearly saturated
-
-    def p99(rate: float) -> int:
-        return next((s["latency_us"]["p99"] for s in steps if s["offered_per_s"] == rate), 0)
-
+    if sustained and first_fail is not None:
+        lo, hi = sustained, first_fail
+        while hi / lo > 1 + refine:
+            mid = round(math.sqrt(lo * hi) / 500) * 500
+            if not lo < mid < hi:
+                break
+            attempt(mid)
+            if mid in passed:
+                lo = sustained = mid
+            else:
+                hi = mid
+    at_sustained = passed.get(sustained)
     return {"max_lossless_per_s": best, "max_sustained_per_s": sustained,
-            "p99_us_at_sustained": p99(sustained), "steps": steps}
+            "p99_us_at_sustained": at_sustained["latency_us"]["p99"] if at_sustained else 0,
+            "p50_us_at_sustained": at_sustained["latency_us"]["p50"] if at_sustained else 0,
+            "highest_step_passed": first_fail is None, "steps": steps}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -332,18 +389,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--step-s", type=float, default=None, help="seconds per offered rate")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     ap.add_argument("--no-mavproxy", action="store_true")
+    ap.add_argument("--only", choices=("bridge", "route"),
+                    help="run one measurement (the ratios need both)")
+    ap.add_argument("--stock-mavproxy", action="store_true",
+                    help="MAVProxy with the kernel's default UDP receive buffer (default: "
+                         "the gateway's 1 MiB)")
     a = ap.parse_args(argv)
     step_s = a.step_s or (1.0 if a.quick else 3.0)
     bridge_rates = [9000, 12000, 16000] if a.quick else [
         5000, 9000, 12000, 16000, 20000, 25000, 30000, 35000, 40000, 50000]
     route_rates = [2000, 5000, 9000, 12000, 16000] if a.quick else [
-        2000, 5000, 7000, 9000, 12000, 16000, 20000, 25000, 30000, 35000, 40000, 50000]
-    result: dict[str, Any] = {"step_s": step_s, "cpus": os.cpu_count()}
-    result["bridge_can_to_can_frame"] = ramp(bench_bridge, bridge_rates, step_s)
-    result["route_gateway"] = ramp(lambda r, s: bench_route("gateway", r, s), route_rates,
-                                   step_s)
+        2000, 5000, 7000, 9000, 12000, 16000, 20000, 25000, 30000, 35000, 40000, 50000, 60000,
+        70000, 80000, 90000, 100000]
+    result: dict[str, Any] = {"step_s": step_s, "cpus": os.cpu_count(),
+                              "load_avg_1min": os.getloadavg()[0],
+                              "mavproxy_rcvbuf": None if a.stock_mavproxy else ROUTER_RCVBUF}
+    if a.only != "route":
+        result["bridge_can_to_can_frame"] = ramp(bench_bridge, bridge_rates, step_s)
+    if a.only != "bridge":
+        result["route_gateway"] = ramp(lambda r, s: bench_route("gateway", r, s), route_rates,
+                                       step_s)
     have_mavproxy = False
-    if not a.no_mavproxy:
+    if not a.no_mavproxy and a.only != "bridge":
         try:
             import MAVProxy  # type: ignore[import-untyped]  # noqa: F401
 
@@ -351,13 +418,14 @@ def main(argv: list[str] | None = None) -> int:
         except ImportError:
             result["route_mavproxy"] = {"skipped": "MAVProxy not installed"}
     if have_mavproxy:
-        result["route_mavproxy"] = ramp(lambda r, s: bench_route("mavproxy", r, s),
-                                        route_rates, step_s)
+        result["route_mavproxy"] = ramp(
+            lambda r, s: bench_route("mavproxy", r, s, a.stock_mavproxy), route_rates, step_s)
         mp_rate = result["route_mavproxy"]["max_sustained_per_s"]
         gw = result["route_gateway"]["max_sustained_per_s"]
-        br = result["bridge_can_to_can_frame"]["max_sustained_per_s"]
         result["ratio_route_gateway_over_mavproxy"] = gw / mp_rate if mp_rate else None
-        result["ratio_bridge_over_mavproxy_route"] = br / mp_rate if mp_rate else None
+        if "bridge_can_to_can_frame" in result:
+            br = result["bridge_can_to_can_frame"]["max_sustained_per_s"]
+            result["ratio_bridge_over_mavproxy_route"] = br / mp_rate if mp_rate else None
     text = json.dumps(result, indent=2)
     print(text)
     if a.out is not None:

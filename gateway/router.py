@@ -17,24 +17,42 @@ a packet claiming to come from the gateway itself is dropped, and a packet alrea
 another link within :attr:`Router.dedupe_window_s` (same source, sequence, message ID and
 checksum) is dropped. Both are counted in ``loops``.
 
-Bad input never reaches the handlers: undecodable bytes (bad prefix, truncated packets, wrong
-length, CRC errors, bad signatures) come back from pymavlink as BAD_DATA and are counted by
-kind; packets with message IDs outside the dialect are counted in ``unknown_ids`` and dropped
-(their CRC cannot be checked without the dialect, so they are not forwarded either). A flood is
-bounded per poll (:attr:`Router.max_per_poll` packets per link), so the CAN side keeps being
-served; what the kernel drops beyond its socket buffer is the OS's count.
+Packets are read on the fast path (:mod:`gateway.fastpath`): each is framed, its CRC checked
+and its target read from the raw bytes, and only the packets the gateway handles itself (for
+its system and component, or broadcast) are decoded by pymavlink. The checks are pymavlink's,
+so bad input never reaches the handlers: bytes that are no packet, CRC errors, bad signatures
+(checked as pymavlink's ``MAVLink.decode`` does, through the link's
+:class:`gateway.signing.SignatureGuard`) are counted by kind in ``bad_data``; a datagram ending
+inside a packet in ``truncated``; packets with message IDs outside the dialect are counted in
+``unknown_ids`` and dropped (their CRC cannot be checked without the dialect, so they are not
+forwarded either). A flood is bounded per poll (:attr:`Router.max_per_poll` packets per link),
+so the CAN side keeps being served; what the kernel drops beyond its socket buffer is the OS's
+count. Route lookups are cached per source link; the cache is cleared whenever the routing
+table learns a new ``(system, component)`` or link, so change :attr:`Router.routes` only
+through the router.
 """
 
 from __future__ import annotations
 
 import logging
 import socket
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from gateway.fastpath import (
+    BAD_FLAGS,
+    BAD_PREFIX,
+    CRC_ERROR,
+    GOOD,
+    TRUNCATED,
+    UNKNOWN_ID,
+    DecodeError,
+    FrameParser,
+)
 from gateway.signing import SignatureGuard, SigningConfig
 from gateway.tlog import TlogWriter
 from hil.mavlink import connect
@@ -58,7 +76,7 @@ class LinkStats:
     bad_data: int = 0  # every BAD_DATA (includes the kinds below)
     crc_errors: int = 0
     bad_length: int = 0
-    bad_prefix: int = 0
+    bad_prefix: int = 0  # bytes that start no packet (and unknown incompatibility flags)
     truncated: int = 0  # a datagram ending in an unfinished packet
     bad_signature: int = 0
     unknown_ids: int = 0
@@ -94,8 +112,7 @@ class Link:
         if scheme in ("udpin", "tcpin") and not rest.startswith(("127.", "localhost:")):
             log.warning("%s: listening beyond loopback, as asked", conn)
         self.conn: Any = connect(conn, system=system, component=component)
-        self.mav: Any = self.conn.mav
-        self.mav.robust_parsing = True
+        self.mav: Any = self.conn.mav  # encoder, and the signing state (its parser is unused)
         self.datagram = conn.startswith(_DATAGRAM_SCHEMES)
         if self.datagram:  # room for bursts while the loop is busy on the CAN side
             port = getattr(self.conn, "port", None)
@@ -104,49 +121,23 @@ class Link:
         self.stats = LinkStats()
         self.guard = (SignatureGuard(self.mav, signing, sign_streams)
                       if signing is not None else None)
+        self.parser = FrameParser(sys.modules[type(self.mav).__module__],
+                                  datagram=self.datagram)
         if self.datagram:
-            # hil.mavlink.connect wraps recv to reset the parser per datagram; we do that here
-            # with better accounting, so take the raw recv back
+            # hil.mavlink.connect wraps recv to reset pymavlink's parser per datagram; the
+            # FrameParser frames each datagram on its own, so take the raw recv back
             self._recv: Callable[..., Any] = type(self.conn).recv.__get__(self.conn)
         else:
             self._recv = self.conn.recv
 
-    def _reset_parser(self) -> None:
-        mav = self.mav
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = 8  # HEADER_LEN_V1 + 2, as the parser starts
-        mav.have_prefix_error = False
-
-    def receive(self, limit: int) -> Iterator[Any]:
-        """Yield up to ``limit`` parsed packets (BAD_DATA included) waiting on the link."""
-        n = 0
-        mav = self.mav
-        while n < limit:
-            try:
-                data = self._recv(65536 if not self.datagram else None)
-            except OSError as exc:  # a TCP peer gone: pymavlink reconnects on the next call
-                log.info("%s: %s", self.name, exc)
-                return
-            if not data:
-                if mav.buf_len() == 0:
-                    return
-                m = mav.parse_char(b"")  # packets still buffered from a stream read
-                if m is None:
-                    return
-                n += 1
-                yield m
-                continue
-            self.stats.bytes_rx += len(data)
-            msgs = mav.parse_buffer(data) or []
-            if self.datagram and mav.buf_len() > 0:
-                # a datagram holds whole packets: what is left is a truncated one
-                self.stats.truncated += 1
-                self._reset_parser()
-            for m in msgs:
-                n += 1
-                yield m
-        self.stats.flood_deferred += 1
+    def read(self) -> bytes:
+        """The next datagram, or the bytes waiting on a stream (empty: nothing waiting)."""
+        try:
+            data = self._recv(None if self.datagram else 65536)
+        except OSError as exc:  # a TCP peer gone: pymavlink reconnects on the next call
+            log.info("%s: %s", self.name, exc)
+            return b""
+        return data if data else b""  # pymavlink returns "" when nothing is waiting
 
     def write(self, buf: bytes) -> None:
         """Send raw bytes (one or more whole packets)."""
@@ -178,6 +169,7 @@ class Router:
 
     max_per_poll = 256
     dedupe_window_s = 2.0
+    _route_cache_max = 4096  # cached (target, source link) lookups, per link
 
     def __init__(self, *, system: int, component: int, tlog: TlogWriter | None = None) -> None:
         self.system = system
@@ -188,8 +180,12 @@ class Router:
         self.sent = 0  # our own messages sent (each to one or more links)
         self._sign_streams: dict[bytes, dict[tuple[int, int, int], int]] = {}
         self.received = 0  # packets received on all links, good or bad
-        self._seen: dict[tuple[int, int, int, int, int], tuple[float, int]] = {}
-        self._seen_order: deque[tuple[float, tuple[int, int, int, int, int]]] = deque()
+        # dedupe: packet key -> (time seen, link index); keys in order of arrival, per poll
+        self._seen: dict[int, tuple[float, int]] = {}
+        self._seen_order: deque[tuple[float, list[int]]] = deque()
+        # per source link: (target_system << 8 | target_component) -> the links to send to;
+        # cleared whenever the routing table or the links change
+        self._route_cache: list[dict[int, tuple[Link, ...]]] = []
 
     def add(self, conn: str, *, signing: SigningConfig | None = None, name: str = "") -> Link:
         """Open and add an endpoint (links signed with the same key share replay state)."""
@@ -197,6 +193,7 @@ class Router:
         link = Link(conn, system=self.system, component=self.component, signing=signing,
                     name=name, sign_streams=streams)
         self.links.append(link)
+        self._route_cache = [{} for _ in self.links]
         return link
 
     # --- sending our own messages --------------------------------------------------------
@@ -224,74 +221,125 @@ class Router:
                 return sorted(i for i in hit if i != exclude)
         return [i for i in range(len(self.links)) if i != exclude]
 
+    def _forward_links(self, system: int, component: int, source: int) -> tuple[Link, ...]:
+        """:meth:`_targets` as links, cached per source link."""
+        cache = self._route_cache[source]
+        key = system << 8 | component
+        out = cache.get(key)
+        if out is None:
+            if len(cache) >= self._route_cache_max:
+                cache.clear()
+            out = cache[key] = tuple(self.links[i] for i in self._targets(system, component,
+                                                                          source))
+        return out
+
+    def _learn(self, src: tuple[int, int], idx: int) -> None:
+        self.routes.setdefault(src, set()).add(idx)
+        for cache in self._route_cache:
+            cache.clear()
+
     # --- receiving -----------------------------------------------------------------------
     def poll(self, now: float | None = None) -> Iterator[tuple[Link, Any]]:
         """Receive on every link; forward what is for others; yield ``(link, msg)`` for every
         good packet addressed to the gateway (or broadcast)."""
         now = time.monotonic() if now is None else now
         self._expire(now)
+        order = self._seen_order
+        if order and not order[-1][1]:
+            order.pop()  # the last poll saw no packet: drop its empty batch
+        keys: list[int] = []  # dedupe keys first seen in this poll
+        order.append((now, keys))
         for idx, link in enumerate(self.links):
-            for msg in link.receive(self.max_per_poll):
-                if self._accept(idx, link, msg, now):
-                    yield link, msg
+            yield from self._poll_link(idx, link, now, keys)
 
-    def _accept(self, idx: int, link: Link, msg: Any, now: float) -> bool:
-        self.received += 1
+    def _poll_link(self, idx: int, link: Link, now: float, keys: list[int]
+                   ) -> Iterator[tuple[Link, Any]]:
+        """Read datagrams (or stream bytes) until nothing waits or ``max_per_poll`` packets
+        were handled, and handle each packet (the fast path: see :mod:`gateway.fastpath`)."""
         st = link.stats
-        st.packets_rx += 1
-        mtype = msg.get_type()
-        if mtype == "BAD_DATA":
-            st.bad_data += 1
-            reason = str(getattr(msg, "reason", "")).lower()
-            if "crc" in reason:
-                st.crc_errors += 1
-            elif "signature" in reason:
-                st.bad_signature += 1
-            elif "length" in reason:
-                st.bad_length += 1
-            else:
-                st.bad_prefix += 1
-            return False
-        if mtype.startswith("UNKNOWN_"):
-            st.unknown_ids += 1
-            return False
-        raw = bytes(msg.get_msgbuf())
-        if self.tlog is not None:
-            self.tlog.write(raw)
-        hdr = msg.get_header()
-        src = (hdr.srcSystem, hdr.srcComponent)
-        if src == (self.system, self.component):
-            st.loops += 1  # our own packet came back: a loop through another router
-            return False
-        key = (hdr.srcSystem, hdr.srcComponent, hdr.seq, hdr.msgId, msg.get_crc())
-        seen = self._seen.get(key)
-        if seen is not None and seen[1] != idx:
-            st.loops += 1  # the same packet already arrived on another link
-            return False
-        self._seen[key] = (now, idx)
-        self._seen_order.append((now, key))
-        last = st.last_seq.get(src)
-        if last is not None:
-            gap = (hdr.seq - last - 1) & 0xFF
-            if gap < 128:  # larger: a reordered or repeated packet, not a loss
-                st.seq_gaps += gap
-        st.last_seq[src] = hdr.seq
-        self.routes.setdefault(src, set()).add(idx)
-        tsys = getattr(msg, "target_system", 0)
-        tcomp = getattr(msg, "target_component", 0)
-        if tsys != self.system or (tcomp not in (0, self.component)):
-            for i in self._targets(tsys, tcomp, exclude=idx):
-                self.links[i].write(raw)
-                st.forwarded_in += 1
-        return tsys in (0, self.system) and tcomp in (0, self.component)
+        parser = link.parser
+        mav = link.mav
+        signing = mav.signing
+        seen = self._seen
+        routes = self.routes
+        last_seq = st.last_seq
+        tlog = self.tlog
+        system, component = self.system, self.component
+        limit = self.max_per_poll
+        n = 0
+        while n < limit:
+            data = link.read()
+            if not data:
+                return
+            st.bytes_rx += len(data)
+            for kind, raw, sysid, compid, seq, msg_id, crc, signed, tsys, tcomp in \
+                    parser.feed(data):
+                if kind == TRUNCATED:
+                    st.truncated += 1  # a datagram ending in an unfinished packet
+                    continue
+                n += 1
+                self.received += 1
+                st.packets_rx += 1
+                if kind != GOOD:
+                    _count_bad(st, kind)
+                    continue
+                sig_ok = False
+                if signing.secret_key is not None:  # as pymavlink's MAVLink.decode checks
+                    accept = False
+                    if signed:
+                        sig_ok = accept = bool(mav.check_signature(raw, sysid, compid))
+                    if not accept and signing.allow_unsigned_callback is not None:
+                        accept = bool(signing.allow_unsigned_callback(mav, msg_id))
+                    if not accept:
+                        st.bad_data += 1
+                        st.bad_signature += 1
+                        continue
+                local = (tsys == 0 or tsys == system) and (tcomp == 0 or tcomp == component)
+                msg = None
+                if local:  # the gateway handles it: decode it in full
+                    try:
+                        msg = parser.decode(raw, sig_ok)
+                    except DecodeError as exc:
+                        _count_bad_reason(st, exc.reason)
+                        continue
+                if tlog is not None:
+                    tlog.write(raw)
+                if sysid == system and compid == component:
+                    st.loops += 1  # our own packet came back: a loop through another router
+                    continue
+                key = crc << 48 | msg_id << 24 | sysid << 16 | compid << 8 | seq
+                prev = seen.get(key)
+                if prev is not None and prev[1] != idx:
+                    st.loops += 1  # the same packet already arrived on another link
+                    continue
+                seen[key] = (now, idx)
+                keys.append(key)
+                src = (sysid, compid)
+                last = last_seq.get(src)
+                if last is not None:
+                    gap = (seq - last - 1) & 0xFF
+                    if gap < 128:  # larger: a reordered or repeated packet, not a loss
+                        st.seq_gaps += gap
+                last_seq[src] = seq
+                heard = routes.get(src)
+                if heard is None or idx not in heard:
+                    self._learn(src, idx)
+                if tsys != system or (tcomp != 0 and tcomp != component):
+                    for out in self._forward_links(tsys, tcomp, idx):
+                        out.write(raw)
+                        st.forwarded_in += 1
+                if msg is not None:
+                    yield link, msg
+        st.flood_deferred += 1
 
     def _expire(self, now: float) -> None:
         horizon = now - self.dedupe_window_s
         order, seen = self._seen_order, self._seen
         while order and order[0][0] < horizon:
-            t, key = order.popleft()
-            if seen.get(key, (None,))[0] == t:
-                del seen[key]
+            t, keys = order.popleft()
+            for key in keys:
+                if seen.get(key, (None,))[0] == t:
+                    del seen[key]
 
     def fds(self) -> list[int]:
         """The descriptors to wait on for incoming packets (for ``select``)."""
@@ -319,3 +367,29 @@ class Router:
         """Close every link (idempotent)."""
         for link in self.links:
             link.close()
+
+
+def _count_bad(st: LinkStats, kind: int) -> None:
+    """Count a packet the fast path refused (kinds of :mod:`gateway.fastpath`)."""
+    if kind == UNKNOWN_ID:
+        st.unknown_ids += 1
+        return
+    st.bad_data += 1
+    if kind == CRC_ERROR:
+        st.crc_errors += 1
+    elif kind in (BAD_PREFIX, BAD_FLAGS):  # bad flags: pymavlink's reason is counted so too
+        st.bad_prefix += 1
+
+
+def _count_bad_reason(st: LinkStats, reason: str) -> None:
+    """Count a packet pymavlink refused, by its BAD_DATA reason."""
+    st.bad_data += 1
+    reason = reason.lower()
+    if "crc" in reason:
+        st.crc_errors += 1
+    elif "signature" in reason:
+        st.bad_signature += 1
+    elif "length" in reason:
+        st.bad_length += 1
+    else:
+        st.bad_prefix += 1
