@@ -9,7 +9,9 @@ and its own statistics (:class:`LinkStats`).
 The :class:`Router` follows the MAVLink routing rules: it learns which link each
 ``(system, component)`` was heard on; a packet with a target goes only to the links that reach
 that target (all others, when the target is unknown yet), a broadcast goes to every other
-link; nothing is sent back on the link it came from. Packets are forwarded byte for byte, so a
+link, and a packet for component 0 of the gateway's own system is handled by the gateway and
+also goes to the links where other components of that system were heard (none: nowhere);
+nothing is sent back on the link it came from. Packets are forwarded byte for byte, so a
 signed packet stays verifiable downstream.
 
 Loops between two gateways (two links joining the same pair of routers) are broken in two ways:
@@ -212,6 +214,13 @@ class Router:
             self.tlog.write(first)
 
     def _targets(self, system: int, component: int, exclude: int) -> list[int]:
+        if system == self.system and component == 0:
+            # every component of our own system: the others are where they were heard
+            own: set[int] = set()
+            for (s, c), links in self.routes.items():
+                if s == system and c != self.component:
+                    own |= links
+            return sorted(i for i in own if i != exclude)
         if system and system != self.system:
             hit: set[int] = set()
             for (s, c), links in self.routes.items():
@@ -324,7 +333,7 @@ class Router:
                 heard = routes.get(src)
                 if heard is None or idx not in heard:
                     self._learn(src, idx)
-                if tsys != system or (tcomp != 0 and tcomp != component):
+                if tsys != system or tcomp != component:  # (ours, 0): our other components
                     for out in self._forward_links(tsys, tcomp, idx):
                         out.write(raw)
                         st.forwarded_in += 1

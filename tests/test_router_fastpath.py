@@ -320,6 +320,28 @@ def test_routing_follows_the_learned_table(net: Net) -> None:
     assert net.stats(1).forwarded_in == 2
 
 
+def test_component_0_of_our_system_reaches_our_other_components(net: Net) -> None:
+    gcs = encoder()
+    to_all_of_us = pack(gcs, gcs.command_long_encode(GW[0], 0, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    net.send(to_all_of_us)  # no other component of ours known yet: handled here only
+    net.pump(lambda: len(net.got) == 1)
+    assert net.received(0) == [] and net.received(1) == []
+    net.send(can_frame(encoder(), (250, 0)))  # so link 2's socket has an address to answer
+    net.pump(lambda: net.stats().forwarded_in == 2)
+    _, addr = net.peers[1].recvfrom(100)
+    net.received(0)
+    camera = encoder(GW[0], 100)  # a component of our own system, on link 2
+    net.peers[1].sendto(pack(camera, camera.heartbeat_encode(30, 8, 0, 0, 4)), addr)
+    net.pump(lambda: (GW[0], 100) in net.router.routes)
+    net.received(0)
+    again = pack(gcs, gcs.command_long_encode(GW[0], 0, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    net.send(again)
+    net.pump(lambda: len(net.got) == 3)  # the camera's heartbeat and the command
+    assert [m.get_type() for _, m in net.got[1:]] == ["HEARTBEAT", "COMMAND_LONG"]
+    assert net.received(1) == [again]  # to the camera's link
+    assert net.received(0) == []  # not to links without components of ours
+
+
 def test_crc_broken_packet_is_counted_and_dropped(net: Net) -> None:
     good = can_frame(encoder(), (250, 0))
     bad = good[:12] + bytes([good[12] ^ 0x40]) + good[13:]
