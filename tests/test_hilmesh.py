@@ -196,3 +196,21 @@ def test_channel_files_removed_only_when_empty(tmp_path: Path) -> None:
     ch.close()
     ch.close()
     assert not ch.dir.exists()
+
+
+def test_invalid_frames_are_refused_and_nothing_is_sent(channel: MeshChannel) -> None:
+    classic = MeshBus(channel.channel, runtime_dir=channel.runtime_dir, fd=False)
+    rx = can.Bus(**channel.bus_kwargs())
+    try:
+        with pytest.raises(can.CanOperationError, match="fd=False"):
+            classic.send(can.Message(arbitration_id=0x10, is_fd=True, data=bytes(12)))
+        nine = can.Message(arbitration_id=0x10, data=bytes(8), check=False)
+        nine.data = bytearray(9)  # a classic frame with 9 bytes
+        with pytest.raises(can.CanOperationError, match="9 data bytes"):
+            classic.send(nine)
+        assert rx.recv(0.2) is None  # neither reached the bus
+        classic.send(frame(9, 1))
+        assert drain(rx) == [(9, 1)]
+    finally:
+        classic.shutdown()
+        rx.shutdown()
