@@ -60,7 +60,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Self
 
 import can
 from can import CanProtocol
@@ -73,6 +73,7 @@ __all__ = [
     "DEFAULT_QUEUE_FRAMES",
     "Hub",
     "HubProcess",
+    "LocalChannel",
     "LoopbackBus",
     "channel_dir",
     "serve_hub",
@@ -134,6 +135,27 @@ def channel_dir(channel: str, runtime_dir: str | os.PathLike[str] | None = None,
         or tempfile.gettempdir()
     )
     return Path(base).resolve() / f"{kind}-{os.getuid()}" / channel
+
+
+def init_channel_bus(bus: can.BusABC, channel: Any,
+                     runtime_dir: str | os.PathLike[str] | None, *, kind: str,
+                     receive_own_messages: bool, fd: bool) -> Path:
+    """The attributes hilgate's two bus classes (hilbus, hilmesh) share; returns the channel
+    directory.
+
+    :raises can.CanInitializationError: a bad channel name.
+    """
+    name = str(channel)
+    try:
+        directory = channel_dir(name, runtime_dir, kind=kind)
+    except ConfigError as exc:
+        raise can.CanInitializationError(str(exc)) from exc
+    bus.channel = name  # type: ignore[attr-defined]
+    bus.channel_info = f"{kind} channel {name} ({directory})"
+    bus.receive_own_messages = receive_own_messages  # type: ignore[attr-defined]
+    bus._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+    bus.last_seq = 0  # type: ignore[attr-defined]
+    return directory
 
 
 def _encode(msg: can.Message, sender: int) -> bytes:
@@ -433,6 +455,10 @@ class LoopbackBus(can.BusABC):
         :class:`hil.errors.BusError` when opened through :func:`hil.bus.open_bus`).
     """
 
+    channel: str
+    receive_own_messages: bool
+    last_seq: int
+
     def __init__(
         self,
         channel: Any = "hil",
@@ -444,15 +470,9 @@ class LoopbackBus(can.BusABC):
         connect_timeout: float = 2.0,
         **kwargs: Any,
     ) -> None:
-        name = str(channel)
-        try:
-            self._dir = channel_dir(name, runtime_dir)
-        except ConfigError as exc:
-            raise can.CanInitializationError(str(exc)) from exc
-        self.channel = name
-        self.channel_info = f"hilbus channel {name} ({self._dir})"
-        self.receive_own_messages = receive_own_messages
-        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._dir = init_channel_bus(self, channel, runtime_dir, kind="hilbus",
+                                     receive_own_messages=receive_own_messages, fd=fd)
+        name = self.channel
         self._fd = fd
         #: Frames this bus lost because it did not read fast enough (counted, never silent).
         self.dropped = 0
@@ -648,7 +668,56 @@ def _hub_answers(channel: str, runtime_dir: str | os.PathLike[str] | None, timeo
     return True
 
 
-class HubProcess:
+class LocalChannel:
+    """A hilgate channel on this machine: its name, runtime directory, connection string and
+    ``can.Bus`` keyword arguments; a context manager (:meth:`start` ... :meth:`close`).
+
+    Shared by :class:`HubProcess` (``hilbus``) and :class:`hil.bus.mesh.MeshChannel`
+    (``hilmesh``).
+
+    :param channel: channel name; default a fresh ``hil-<random>``.
+    :param runtime_dir: base directory (see :func:`channel_dir`).
+    :raises ConfigError: a bad channel name.
+    """
+
+    interface = ""
+
+    def __init__(self, channel: str | None = None, *,
+                 runtime_dir: str | os.PathLike[str] | None = None) -> None:
+        self.channel = channel or f"hil-{secrets.token_hex(4)}"
+        self.dir = channel_dir(self.channel, runtime_dir, kind=self.interface)  # validates
+        self.runtime_dir = str(runtime_dir) if runtime_dir is not None else None
+        self.conn = f"{self.interface}:{self.channel}"
+
+    @property
+    def pid(self) -> int | None:
+        """PID of the channel's server process (None: none, or not started)."""
+        return None
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``can.Bus`` to join this channel."""
+        kw: dict[str, Any] = {"interface": self.interface, "channel": self.channel}
+        if self.runtime_dir is not None:
+            kw["runtime_dir"] = self.runtime_dir
+        return kw
+
+    def start(self) -> Self:
+        """Make the channel usable; returns self."""
+        return self
+
+    def close(self) -> None:
+        """Release what :meth:`start` made. Idempotent."""
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+class HubProcess(LocalChannel):
     """The hub of one channel as a child process, started and waited for; a context manager.
 
     ``conn`` is the connection string clients use (``hilbus:NAME``).
@@ -660,6 +729,8 @@ class HubProcess:
     :param start_timeout_s: longest wait for the hub to answer, s.
     """
 
+    interface = "hilbus"
+
     def __init__(
         self,
         channel: str | None = None,
@@ -669,11 +740,8 @@ class HubProcess:
         log_path: Path | None = None,
         start_timeout_s: float = 15.0,
     ) -> None:
-        self.channel = channel or f"hil-{secrets.token_hex(4)}"
-        channel_dir(self.channel, runtime_dir)  # validates the name now
-        self.runtime_dir = str(runtime_dir) if runtime_dir is not None else None
+        super().__init__(channel, runtime_dir=runtime_dir)
         self.queue_frames = queue_frames
-        self.conn = f"hilbus:{self.channel}"
         self._log_path = log_path
         self._timeout = start_timeout_s
         self._proc: subprocess.Popen[bytes] | None = None
@@ -684,20 +752,13 @@ class HubProcess:
         return self._proc.pid if self._proc else None
 
     def _owns_lock(self) -> bool:
-        lock = channel_dir(self.channel, self.runtime_dir) / "hub.lock"
+        lock = self.dir / "hub.lock"
         try:
             return self._proc is not None and lock.read_text().strip() == str(self._proc.pid)
         except OSError:
             return False
 
-    def bus_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments for ``can.Bus`` to reach this hub."""
-        kw: dict[str, Any] = {"interface": "hilbus", "channel": self.channel}
-        if self.runtime_dir is not None:
-            kw["runtime_dir"] = self.runtime_dir
-        return kw
-
-    def start(self) -> HubProcess:
+    def start(self) -> Self:
         """Start the hub and wait until it answers.
 
         :raises BusTimeoutError: it did not answer in time.
@@ -734,14 +795,6 @@ class HubProcess:
         if proc is None:
             return
         stop_process(proc, timeout_s)
-
-    def __enter__(self) -> HubProcess:
-        return self.start()
-
-    def __exit__(
-        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -59,15 +59,12 @@ import struct
 import threading
 import time
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import can
-from can import CanProtocol
 
-from hil.bus.loopback import channel_dir
+from hil.bus.loopback import LocalChannel, init_channel_bus
 from hil.bus.wire import F_EXTENDED, F_FD, F_REMOTE, flags_of, message_of, payload_of
-from hil.errors import ConfigError
 
 __all__ = ["MAX_MEMBERS", "MeshBus", "MeshChannel"]
 
@@ -130,6 +127,10 @@ class MeshBus(can.BusABC):
         files cannot be created.
     """
 
+    channel: str
+    receive_own_messages: bool
+    last_seq: int
+
     def __init__(
         self,
         channel: Any = "hil",
@@ -140,15 +141,9 @@ class MeshBus(can.BusABC):
         runtime_dir: str | os.PathLike[str] | None = None,
         **kwargs: Any,
     ) -> None:
-        name = str(channel)
-        try:
-            self._dir = channel_dir(name, runtime_dir, kind="hilmesh")
-        except ConfigError as exc:
-            raise can.CanInitializationError(str(exc)) from exc
-        self.channel = name
-        self.channel_info = f"hilmesh channel {name} ({self._dir})"
-        self.receive_own_messages = receive_own_messages
-        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._dir = init_channel_bus(self, channel, runtime_dir, kind="hilmesh",
+                                     receive_own_messages=receive_own_messages, fd=fd)
+        name = self.channel
         self._fd = fd
         #: Global sequence number of the last frame this bus received (1, 2, ... per channel).
         self.last_seq = 0
@@ -444,30 +439,24 @@ def _alive(directory: Path, slot: int, token: int) -> bool:
     return _alive_path(directory / f"m-{slot:02d}-{token:016x}.fifo")
 
 
-class MeshChannel:
+class MeshChannel(LocalChannel):
     """A fresh hilmesh channel for one run: its name, connection string and clean-up.
 
     No process is started (members create the channel); :meth:`close` removes the channel's
-    files once every member has left. A context manager.
+    files once every member has left. A context manager. ``conn`` carries ``runtime_dir`` when
+    one is given, so another process can join with it alone.
 
     :param channel: channel name; default a fresh ``hil-<random>``.
     :param runtime_dir: base directory (see :func:`channel_dir`).
     """
 
-    pid: int | None = None  # no server process (the orchestrator's interface with HubProcess)
+    interface = "hilmesh"
 
     def __init__(self, channel: str | None = None, *,
                  runtime_dir: str | os.PathLike[str] | None = None) -> None:
-        self.channel = channel or f"hil-{secrets.token_hex(4)}"
-        self.dir = channel_dir(self.channel, runtime_dir, kind="hilmesh")  # validates the name
-        self.runtime_dir = str(runtime_dir) if runtime_dir is not None else None
-        self.conn = f"hilmesh:{self.channel}"
+        super().__init__(channel, runtime_dir=runtime_dir)
         if self.runtime_dir is not None:
             self.conn += f"?runtime_dir={self.runtime_dir}"
-
-    def start(self) -> MeshChannel:
-        """Nothing to start (kept for symmetry with the hub and relay); returns self."""
-        return self
 
     def members(self) -> list[tuple[int, int]]:
         """``(slot, pid)`` of every registered member (members that died stay listed until a
@@ -485,13 +474,6 @@ class MeshChannel:
                     out.append((slot, pid))
         return out
 
-    def bus_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments for ``can.Bus`` to join this channel."""
-        kw: dict[str, Any] = {"interface": "hilmesh", "channel": self.channel}
-        if self.runtime_dir is not None:
-            kw["runtime_dir"] = self.runtime_dir
-        return kw
-
     def close(self) -> None:
         """Remove the channel's files when no live member is left. Idempotent."""
         d = self.dir
@@ -504,14 +486,6 @@ class MeshChannel:
                 p.unlink()
         with contextlib.suppress(OSError):
             d.rmdir()
-
-    def __enter__(self) -> MeshChannel:
-        return self.start()
-
-    def __exit__(
-        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def _alive_path(path: Path) -> bool:
