@@ -19,6 +19,7 @@ from gateway.canside import CanSide
 from gateway.mavside import MavlinkService
 from gateway.signing import SigningConfig, key_from_passphrase, load_key
 from hil.bus.connection import open_bus
+from hil.bus.wakeable import with_descriptor
 from hil.errors import ConfigError
 
 __all__ = ["Gateway", "main_gateway", "signing_config"]
@@ -58,7 +59,8 @@ class Gateway:
         node_timeout_s: float = 3.0,
         system: int = 1,
     ) -> None:
-        self.can = CanSide(open_bus(bus_conn))
+        # a bus with no descriptor (virtual, remote) gets one: the loop then always selects
+        self.can = CanSide(with_descriptor(open_bus(bus_conn)))
         try:
             self.mav = MavlinkService(
                 mavlink_conn, self.can, keepalive=not lockstep, tlog=tlog,
@@ -79,10 +81,10 @@ class Gateway:
         """Serve until :meth:`stop`.
 
         Each pass drains the CAN side (bounded, so MAVLink is never starved), then MAVLink
-        (bounded per link). When both were idle it waits for either: with ``select`` on the
-        bus's and the links' descriptors when the bus has one (socketcan, hilbus), else
-        blocking up to 0.5 ms on the bus (python-can virtual, remote), so a MAVLink packet
-        waits at most that long.
+        (bounded per link). When both were idle it waits for either with ``select`` on the
+        bus's and the links' descriptors (a bus without one, python-can virtual or remote, got
+        one from :func:`hil.bus.wakeable.with_descriptor`). Only a bus whose descriptor still
+        fails is polled, blocking up to 0.5 ms on it.
         """
         bus = self.can.bus
         try:
