@@ -185,9 +185,10 @@ def test_up_serves_a_ground_station_and_stops_cleanly(tmp_path: Path) -> None:
 def test_realtime_node_pacing_reaches_the_mcu(tmp_path: Path) -> None:
     """A scenario node's ``pacing`` becomes ``hil mcu --cpu/--spin-margin-us``; the MCU's own
     report (its stats file, in metrics.json) says what it got."""
+    cpu = min(os.sched_getaffinity(0))
     text = SCENARIO.read_text().replace(
         "    firmware: motor_module",
-        "    firmware: motor_module\n    pacing: {cpu: 0, spin_margin_us: 100}")
+        f"    firmware: motor_module\n    pacing: {{cpu: {cpu}, spin_margin_us: 100}}")
     assert "pacing" in text
     sc = tmp_path / "paced.yaml"
     sc.write_text(text)
@@ -196,5 +197,5 @@ def test_realtime_node_pacing_reaches_the_mcu(tmp_path: Path) -> None:
     m = json.loads((out / "metrics.json").read_text())
     pacing = m["run"]["mcu_pacing"]["node1"]
     assert pacing["spin_margin_us"] == 100, r.stdout + r.stderr
-    assert pacing["realtime"]["cpus"] == [0]
+    assert pacing["realtime"]["cpus"] == [cpu]
     assert pacing["realtime"]["policy"] == "SCHED_OTHER"  # no FIFO asked for
