@@ -18,11 +18,35 @@ from typing import Any
 from firmware_sim.node import McuNode
 from firmware_sim.runner import NodeRunner, make_node
 from gateway.daemon import Gateway
+from gateway.signing import signing_timestamp_now
 from hil.bus.connection import open_bus
 from hil.bus.relay import free_port
 from hil.gcs import GroundStation
 
-__all__ = ["GatewayRig", "free_udp_port"]
+__all__ = ["GatewayRig", "encoder", "free_udp_port", "pack"]
+
+
+def encoder(system: int = 255, component: int = 190, key: bytes | None = None,
+            dialect: Any = None, timestamp: int | None = None) -> Any:
+    """A sans-IO pymavlink encoder (MAVLink 2 common by default), signing with ``key``."""
+    if dialect is None:
+        from pymavlink.dialects.v20 import common
+
+        dialect = common
+    enc = dialect.MAVLink(None, srcSystem=system, srcComponent=component)
+    if key is not None:
+        enc.signing.secret_key = key
+        enc.signing.sign_outgoing = True
+        enc.signing.link_id = 0
+        enc.signing.timestamp = timestamp if timestamp is not None else signing_timestamp_now()
+    return enc
+
+
+def pack(enc: Any, msg: Any) -> bytes:
+    """``msg`` packed by ``enc`` (its sequence number advanced)."""
+    buf = bytes(msg.pack(enc))
+    enc.seq = (enc.seq + 1) % 256
+    return buf
 
 
 def free_udp_port() -> int:

@@ -19,28 +19,10 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from gateway.signing import SigningConfig, key_from_passphrase, signing_timestamp_now
-from gateway.testing import GatewayRig, free_udp_port
+from gateway.testing import GatewayRig, encoder, free_udp_port, pack
 from hil.mavlink import connect
 
 KEY = key_from_passphrase("hilgate test key")
-
-
-def encoder(system: int = 255, component: int = 190, key: bytes | None = None,
-            timestamp: int | None = None) -> Any:
-    """A sans-IO pymavlink encoder (optionally signing)."""
-    m = mav.MAVLink(None, srcSystem=system, srcComponent=component)
-    if key is not None:
-        m.signing.secret_key = key
-        m.signing.sign_outgoing = True
-        m.signing.link_id = 0
-        m.signing.timestamp = timestamp if timestamp is not None else signing_timestamp_now()
-    return m
-
-
-def pack(enc: Any, msg: Any) -> bytes:
-    buf: bytes = msg.pack(enc)
-    enc.seq = (enc.seq + 1) % 256
-    return buf
 
 
 @pytest.fixture

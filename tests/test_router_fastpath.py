@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mav
 from gateway import fastpath as fp
 from gateway.router import Link, Router
 from gateway.signing import SigningConfig, key_from_passphrase, signing_timestamp_now
-from gateway.testing import free_udp_port
+from gateway.testing import encoder, free_udp_port, pack
 
 KEY = key_from_passphrase("hilgate fast path")
 GW = (1, 1)  # the router's own system and component
@@ -56,23 +56,6 @@ def messages(draw: Callable[..., Any], dialect: Any = mav) -> Any:
     values = [_value(draw, t, counts[n]) for n, t in zip(cls.fieldnames, cls.fieldtypes,
                                                           strict=True)]
     return cls(*values)
-
-
-def encoder(system: int = 255, component: int = 190, key: bytes | None = None,
-            dialect: Any = mav, timestamp: int | None = None) -> Any:
-    enc = dialect.MAVLink(None, srcSystem=system, srcComponent=component)
-    if key is not None:
-        enc.signing.secret_key = key
-        enc.signing.sign_outgoing = True
-        enc.signing.link_id = 0
-        enc.signing.timestamp = timestamp if timestamp is not None else signing_timestamp_now()
-    return enc
-
-
-def pack(enc: Any, msg: Any) -> bytes:
-    buf = bytes(msg.pack(enc))
-    enc.seq = (enc.seq + 1) % 256
-    return buf
 
 
 def can_frame(enc: Any, target: tuple[int, int], counter: int = 0) -> bytes:

@@ -65,7 +65,7 @@ from typing import Any, Self
 import can
 from can import CanProtocol
 
-from hil.bus.wire import F_EXTENDED, F_FD, flags_of, message_of, payload_of
+from hil.bus.wire import F_EXTENDED, F_FD, flags_of, message_of, payload_of, wait_readable
 from hil.errors import BusError, BusTimeoutError, ConfigError
 from hil.procs import stop_process
 
@@ -112,7 +112,6 @@ _MAX_FILTERS = 64
 _HELLO_OWN = 0x01
 
 _MAX_DGRAM = _FRAME.size + 64
-_FOREVER_S = 3600.0  # recv(timeout=None) waits in slices of this, s
 
 
 def channel_dir(channel: str, runtime_dir: str | os.PathLike[str] | None = None, *,
@@ -585,16 +584,8 @@ class LoopbackBus(can.BusABC):
             try:
                 data = rx.recv(_MAX_DGRAM)
             except BlockingIOError:
-                if deadline is None:
-                    left = _FOREVER_S
-                else:
-                    left = (deadline - time.monotonic_ns()) / 1e9
-                    if left <= 0:
-                        return None, False
-                try:
-                    select.select([rx], [], [], left)
-                except (OSError, ValueError) as exc:
-                    raise can.CanOperationError(f"hilbus receive failed: {exc}") from exc
+                if not wait_readable(rx.fileno(), deadline, "hilbus"):
+                    return None, False
                 continue
             except OSError as exc:
                 raise can.CanOperationError(f"hilbus receive failed: {exc}") from exc

@@ -53,7 +53,6 @@ import fcntl
 import mmap
 import os
 import secrets
-import select
 import stat
 import struct
 import threading
@@ -64,7 +63,15 @@ from typing import Any
 import can
 
 from hil.bus.loopback import LocalChannel, init_channel_bus
-from hil.bus.wire import F_EXTENDED, F_FD, F_REMOTE, flags_of, message_of, payload_of
+from hil.bus.wire import (
+    F_EXTENDED,
+    F_FD,
+    F_REMOTE,
+    flags_of,
+    message_of,
+    payload_of,
+    wait_readable,
+)
 
 __all__ = ["MAX_MEMBERS", "MeshBus", "MeshChannel"]
 
@@ -95,7 +102,6 @@ _REGISTRY_SIZE = _HEADER_SIZE + MAX_MEMBERS * _SLOT_SIZE
 # monotonic time (ns); then the data bytes (0..64; none for remote frames)
 _REC = struct.Struct("<BBBxIQq")
 _READ_BYTES = 1 << 16
-_FOREVER_S = 3600.0
 
 _Filters = tuple[tuple[int, int, int], ...] | None
 
@@ -375,16 +381,8 @@ class MeshBus(can.BusABC):
             try:
                 chunk = os.read(self._rfd, _READ_BYTES)
             except BlockingIOError:
-                if deadline is None:
-                    left = _FOREVER_S
-                else:
-                    left = (deadline - time.monotonic_ns()) / 1e9
-                    if left <= 0:
-                        return None, False
-                try:
-                    select.select([self._rfd], [], [], left)
-                except (OSError, ValueError) as exc:
-                    raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc
+                if not wait_readable(self._rfd, deadline, "hilmesh"):
+                    return None, False
                 continue
             except OSError as exc:
                 raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc

@@ -6,12 +6,15 @@ length, arbitration ID, ...) plus the data bytes; this module holds the part the
 
 from __future__ import annotations
 
+import select
 import time
 
 import can
 
 __all__ = ["F_BRS", "F_ERROR", "F_ESI", "F_EXTENDED", "F_FD", "F_REMOTE", "flags_of",
-           "message_of", "payload_of"]
+           "message_of", "payload_of", "wait_readable"]
+
+_FOREVER_S = 3600.0  # a wait with no deadline sleeps in slices of this, s
 
 F_EXTENDED = 0x01
 F_REMOTE = 0x02
@@ -64,3 +67,25 @@ def message_of(flags: int, length: int, arb: int, data: bytes, *, channel: str,
         is_rx=is_rx,
         check=False,
     )
+
+
+def wait_readable(fd: int, deadline_ns: int | None, what: str) -> bool:
+    """Wait until ``fd`` is readable or the monotonic ``deadline_ns`` passes (None: wait in
+    slices of an hour); False when the deadline had already passed.
+
+    ``select`` rather than ``poll``: its timeout has µs resolution (``poll()`` and socket
+    timeouts round up to whole ms).
+
+    :raises can.CanOperationError: the descriptor is closed or invalid (``what`` names the bus).
+    """
+    if deadline_ns is None:
+        left = _FOREVER_S
+    else:
+        left = (deadline_ns - time.monotonic_ns()) / 1e9
+        if left <= 0:
+            return False
+    try:
+        select.select([fd], [], [], left)
+    except (OSError, ValueError) as exc:
+        raise can.CanOperationError(f"{what} receive failed: {exc}") from exc
+    return True
