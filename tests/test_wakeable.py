@@ -67,3 +67,25 @@ def test_a_bus_with_a_descriptor_is_left_alone(tmp_path: object) -> None:
     finally:
         bus.shutdown()
         ch.close()
+
+
+class _Broken(can.BusABC):
+    """A bus whose receive fails (a relay that went away)."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="broken")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        raise can.CanOperationError("relay gone")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("relay gone")
+
+
+def test_a_failing_wrapped_bus_is_a_clear_error_not_a_hang() -> None:
+    bus = WakeableBus(_Broken())
+    try:
+        with pytest.raises(can.CanOperationError, match="relay gone"):
+            bus.recv(5.0)
+    finally:
+        bus.shutdown()
