@@ -349,6 +349,9 @@ def main(argv: list[str] | None = None) -> int:
                                                                   time.gmtime()),
         "cpu_model": cpu_model(), "cpus": os.cpu_count(),
         "loadavg_before": os.getloadavg(), "python": platform.python_version(),
+        # set (as on the CI machines): no __pycache__ is written, so every process compiles
+        # the project's modules from source at each start (about 0.1-0.2 s each)
+        "pythondontwritebytecode": bool(os.environ.get("PYTHONDONTWRITEBYTECODE")),
         "repeat": a.repeat, "scenarios": {},
         "trees": {k: str(v) for k, v in trees.items()},
     }

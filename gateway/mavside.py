@@ -94,6 +94,13 @@ log = logging.getLogger(__name__)
 _PARAM_BURST = 64  # PARAM_VALUEs of a list sent per loop pass
 #: s between attempts to load a parameter table that went unanswered (MavlinkService._load_table)
 TABLE_RETRY_S = 1.0
+#: s from the gateway's first node-discovery probe to its second; doubled after each probe up
+#: to PROBE_MAX_S while an expected node is missing (nodes started with the gateway may not
+#: have listened to the first)
+PROBE_FIRST_S = 0.05
+PROBE_MAX_S = 1.0
+#: (system, component) pairs whose first HEARTBEAT is answered at once (MavlinkService)
+HEARD_MAX = 256
 
 
 class MavlinkService(ParamService, CommandService, TelemetryService):
@@ -202,7 +209,10 @@ class MavlinkService(ParamService, CommandService, TelemetryService):
         now = time.monotonic()
         self._boot = now
         self._next_probe = now
+        self._probe_gap_s = PROBE_FIRST_S
         self._probed = False
+        self._ready_sent = False  # the readiness the last HEARTBEAT announced
+        self._heard: set[tuple[int, int]] = set()  # (system, component) heartbeats came from
         self._next_keepalive = now
         self._next_text = now
         self.streams: dict[int, Stream] = {}
@@ -300,11 +310,17 @@ class MavlinkService(ParamService, CommandService, TelemetryService):
 
     def _periodic(self, now: float) -> None:
         if (not self.ready or not self._probed) and now >= self._next_probe:
-            self._next_probe = now + 1.0
+            # nodes started with the gateway may miss the first probe: ask again soon, then
+            # at most every PROBE_MAX_S
+            self._next_probe = now + self._probe_gap_s
+            self._probe_gap_s = min(2.0 * self._probe_gap_s, PROBE_MAX_S)
             self._probed = True
             self.can.probe()
         if self.node_timeout_s is not None:
             self.can.expire_nodes(now, self.node_timeout_s)
+        if self.ready != self._ready_sent:  # BOOT -> STANDBY (or back) goes out at once, not up
+            self._ready_sent = not self._ready_sent  # to a heartbeat period later
+            self._beat_now(now)
         for s in list(self.streams.values()):
             if now >= s.next_due and math.isfinite(s.interval_s):
                 # absolute schedule; after a stall, resynchronise instead of bursting
@@ -341,6 +357,20 @@ class MavlinkService(ParamService, CommandService, TelemetryService):
                     m = send.can_frame_encode(f.target_system, f.target_component, f.bus,
                                               len(f.data), f.id, data)
                 self.router.send(m)
+
+    def _beat_now(self, now: float) -> None:
+        beat = self.streams.get(mav.MAVLINK_MSG_ID_HEARTBEAT)
+        if beat is not None:
+            beat.next_due = min(beat.next_due, now)
+
+    def _on_heartbeat(self, msg: Any) -> None:
+        """A system heard for the first time (a ground station connecting) gets the vehicle's
+        HEARTBEAT at once rather than up to a period later (at most :data:`HEARD_MAX` systems
+        are remembered; beyond them the 1 Hz schedule alone applies)."""
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src not in self._heard and len(self._heard) < HEARD_MAX:
+            self._heard.add(src)
+            self._beat_now(time.monotonic())
 
     def _on_timesync(self, msg: Any) -> None:
         if msg.tc1 != 0:

@@ -160,22 +160,27 @@ def _cmd_run(a: argparse.Namespace) -> int:
         from hil.rig.inprocess import check_inprocess
 
         check_inprocess(sc, settings)
-    _check_rig(sc, settings, a.out, gcs=True)
-    from hil.rig.orchestrator import default_out_dir, run_scenario
+    from hil.rig.sidejobs import SideJobs
 
-    out = a.out or default_out_dir(sc)
-    check_out_dir(out)
-    if stage is not None:
-        stage(f"scenario {sc.name} checked (plant, {len(sc.nodes)} node(s), endpoints)")
-    if not a.quiet:
-        print(f"scenario {sc.name}: {sc.duration_s:g} s at {sc.rate_hz:g} Hz, {settings.mode}, "
-              f"{len(sc.nodes)} node(s), plant {sc.plant_model}", flush=True)
-    if a.inprocess:
-        from hil.rig.inprocess import run_inprocess
+    # the figures' and rig.dbc's process starts now: it imports matplotlib while the rig starts
+    with SideJobs.start() as jobs:
+        _check_rig(sc, settings, a.out, gcs=True)
+        from hil.rig.orchestrator import default_out_dir, run_scenario
 
-        res = run_inprocess(sc, settings, out, progress=not a.quiet, stage=stage)
-    else:
-        res = run_scenario(sc, settings, out, progress=not a.quiet, stage=stage)
+        out = a.out or default_out_dir(sc)
+        check_out_dir(out)
+        if stage is not None:
+            stage(f"scenario {sc.name} checked (plant, {len(sc.nodes)} node(s), endpoints)")
+        if not a.quiet:
+            print(f"scenario {sc.name}: {sc.duration_s:g} s at {sc.rate_hz:g} Hz, "
+                  f"{settings.mode}, {len(sc.nodes)} node(s), plant {sc.plant_model}",
+                  flush=True)
+        if a.inprocess:
+            from hil.rig.inprocess import run_inprocess
+
+            res = run_inprocess(sc, settings, out, progress=not a.quiet, stage=stage, jobs=jobs)
+        else:
+            res = run_scenario(sc, settings, out, progress=not a.quiet, stage=stage, jobs=jobs)
     m = res.metrics
     if not a.quiet:
         from hil.analysis.design import design_lines

@@ -45,3 +45,20 @@ def test_the_probe_can_fail() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=120)
     assert "control" in json.loads(out.stdout.strip().splitlines()[-1])
+
+
+#: firmware whose node process runs on Python ints alone: not even numpy (about 0.1 s of each
+#: start on the 2-vCPU machine, 2026-12-17)
+NO_NUMPY = {
+    "motor module": "import rigs.os4.motor_module",
+    "OS4 IMU and attitude": "import rigs.os4.imu_node, rigs.os4.attitude_node",
+    "fixed-point package": "import controllers.fixedpoint, controllers.fixedpoint.protocols",
+}
+
+
+@pytest.mark.parametrize("what", sorted(NO_NUMPY))
+def test_integer_firmware_does_not_load_numpy(what: str) -> None:
+    code = PROBE.format(imports=NO_NUMPY[what], heavy=("numpy",))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [], what

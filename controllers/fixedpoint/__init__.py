@@ -44,10 +44,6 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-# ``discretize`` is both a submodule and its function: bind the function now (the module is
-# light), or importing the submodule would shadow it.
-from .discretize import discretize
-
 if TYPE_CHECKING:
     from .analysis import (
         ClosedLoopResult,
@@ -60,7 +56,7 @@ if TYPE_CHECKING:
         pole_zero_report,
     )
     from .cexport import CSource, export_c, export_program_c, write_c
-    from .discretize import as_tf, discretize, parse_tf
+    from .discretization import as_tf, discretize, parse_tf
     from .pid import FixedPID, FloatPIDTwin
     from .program import IntProgram, OverflowRefusal, UnstableRefusal
     from .program_io import program_from_dict, program_to_dict
@@ -98,7 +94,7 @@ _LAZY: dict[str, tuple[str, ...]] = {
         "export_program_c",
         "write_c",
     ),
-    "discretize": (
+    "discretization": (
         "as_tf",
         "discretize",
         "parse_tf",

@@ -17,7 +17,7 @@ import numpy as np
 
 from hil.errors import ParameterError
 
-from .discretize import as_tf, discretize, parse_tf
+from .discretization import as_tf, discretize, parse_tf
 from .pid import FixedPID
 from .protocols import FirmwareController, MimoController
 from .qformat import QFormat

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import importlib
 import math
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from hil.errors import ConfigError
 from hil.registry import plugin_table
@@ -23,8 +23,8 @@ if TYPE_CHECKING:  # types only: the rig layer (scenario, outputs) imports this 
     from hil.rig.outputs import LoggedFrame
     from hil.rig.scenario import Scenario
 
-__all__ = ["ANALYZERS", "RunContext", "analyzer_for", "check_limits", "checks_for",
-           "known_analyzers"]
+__all__ = ["ANALYZERS", "InlineJobs", "JobRunner", "RunContext", "analyzer_for",
+           "check_limits", "checks_for", "known_analyzers"]
 
 # Plant model → analysis module of the shipped rigs; third-party rigs add theirs through the
 # ``hilgate.rigs`` entry points.
@@ -37,16 +37,36 @@ ANALYZERS: dict[str, str] = {
 }
 
 
+class JobRunner(Protocol):
+    """Where an analysis sends a call that writes a file nothing else in the run reads (a
+    figure): :class:`InlineJobs`, or ``hil run``'s second process
+    (:class:`hil.rig.sidejobs.SideJobs`)."""
+
+    def call(self, fn: Callable[..., object], *args: Any) -> None:
+        """Run ``fn(*args)`` (a module-level function) now or later, before the run directory
+        is complete."""
+
+
+class InlineJobs:
+    """Runs each job at once, in this process (``hil report``, sweeps, benchmarks)."""
+
+    def call(self, fn: Callable[..., object], *args: Any) -> None:
+        """``fn(*args)``, its exceptions propagating."""
+        fn(*args)
+
+
 @dataclass
 class RunContext:
     """What an analyzer gets: the scenario, the logged frames, the run directory, the
-    orchestrator's results (GCS answers, faults...) and the mode."""
+    orchestrator's results (GCS answers, faults...), the mode, and where figure writers go
+    (``jobs.call(plot_function, *args)``: the same file whichever process draws it)."""
 
     scenario: Scenario
     frames: list[LoggedFrame]
     out: Path
     results: dict[str, Any] = field(default_factory=dict)
     lockstep: bool = True
+    jobs: JobRunner = field(default_factory=InlineJobs)
 
 
 def known_analyzers() -> dict[str, str]:

@@ -96,7 +96,13 @@ def load_database() -> cantools.database.can.Database:
             {m.name for m in part.messages} & {m.name for m in db.messages}
         if clash:
             raise ProtocolError(f"{name} redefines frames already defined: {sorted(clash)}")
-        db.add_dbc_string(text)
+        # what ``Database.add_dbc_string`` does, without parsing the text a second time
+        db.messages.extend(part.messages)
+        db.nodes[:] = part.nodes
+        db.buses[:] = part.buses
+        db.version = part.version
+        db.dbc = part.dbc
+    db.refresh()
     return db
 
 

@@ -33,7 +33,7 @@ import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from firmware_sim.runner import NodeRunner, make_node
 from gateway.canside import CanSide
@@ -54,10 +54,14 @@ from hil.rig.orchestrator import (
     finish_run,
     gcs_action,
     gcs_side,
+    send_rig_dbc,
 )
 from hil.rig.outputs import write_param_defs
 from hil.rig.procs import start_timeout_s
 from hil.rig.scenario import RunSettings, Scenario, Step
+
+if TYPE_CHECKING:
+    from hil.rig.sidejobs import SideJobs
 
 __all__ = ["InProcessRig", "can_log_by_node", "check_inprocess", "compare_runs",
            "plant_lines", "run_inprocess"]
@@ -241,8 +245,12 @@ class InProcessRig:
 def run_inprocess(
     sc: Scenario, settings: RunSettings, out_dir: Path | None = None,
     *, progress: bool = False, stage: Callable[[str], None] | None = None,
+    jobs: SideJobs | None = None,
 ) -> RunResult:
     """Run ``sc`` in this process (see the module doc) and write its run directory.
+
+    :param jobs: the second process for the figures and ``rig.dbc`` (``hil run``; see
+        :func:`hil.rig.orchestrator.finish_run`).
 
     :raises ConfigError: what :func:`check_inprocess` refuses (nothing is created then).
     """
@@ -261,6 +269,7 @@ def run_inprocess(
         rig.close()
         run_dir.discard()
         raise
+    send_rig_dbc(sc, out, jobs)
     groups: dict[int, list[Step]] = {}
     for s in sc.timeline:
         groups.setdefault(round(s.t * sc.rate_hz), []).append(s)
@@ -291,7 +300,7 @@ def run_inprocess(
     results["exit_codes"] = {}
     results["logger_dropped"] = 0  # the ordered bus loses nothing
     results["statustext"] = statustexts
-    return finish_run(sc, out, frames, results, lockstep=True, wall0=wall0)
+    return finish_run(sc, out, frames, results, lockstep=True, wall0=wall0, jobs=jobs)
 
 
 def can_log_by_node(log: Path) -> dict[int, list[str]]:

@@ -23,11 +23,11 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
-from hil.analysis import RunContext, analyzer_for
+from hil.analysis import InlineJobs, JobRunner, RunContext, analyzer_for
 from hil.bus.connection import open_bus
 from hil.bus.loopback import HubProcess
 from hil.bus.mesh import MeshChannel
@@ -48,6 +48,9 @@ from hil.rig.placement import CpuPlan, plan_cpus
 from hil.rig.procs import ProcessGroup, start_timeout_s
 from hil.rig.scenario import RunSettings, Scenario, Step
 from hil.rig.schema import action_arg
+
+if TYPE_CHECKING:
+    from hil.rig.sidejobs import SideJobs
 
 __all__ = ["BusLogger", "Rig", "RunResult", "run_scenario"]
 
@@ -510,6 +513,7 @@ def default_out_dir(sc: Scenario) -> Path:
 def run_scenario(
     sc: Scenario, settings: RunSettings, out_dir: Path | None = None,
     *, progress: bool = False, stage: Callable[[str], None] | None = None,
+    jobs: SideJobs | None = None,
 ) -> RunResult:
     """Run ``sc`` end to end and write its run directory.
 
@@ -517,6 +521,7 @@ def run_scenario(
     left (:meth:`hil.cliargs.RunDir.discard`): a child's log with something in it is kept.
 
     :param stage: progress lines as the rig comes up (see :meth:`Rig.start`).
+    :param jobs: the second process for the figures and ``rig.dbc`` (:func:`finish_run`).
     """
     out = out_dir or default_out_dir(sc)
     lockstep = settings.mode == "lockstep"
@@ -534,6 +539,7 @@ def run_scenario(
         rig.close()
         rig.run_dir.discard()
         raise
+    send_rig_dbc(sc, out, jobs)
     try:
         results["bus"] = rig.bus_conn
         results["cpu_placement"] = rig.placement.as_dict()
@@ -583,22 +589,27 @@ def run_scenario(
         results["logger_dropped"] = lost if isinstance(lost, int) else None
         results["exit_codes"] = rig.close()
     results["statustext"] = statustexts
-    return finish_run(sc, out, frames, results, lockstep=lockstep, wall0=wall0)
+    return finish_run(sc, out, frames, results, lockstep=lockstep, wall0=wall0, jobs=jobs)
 
 
 def finish_run(sc: Scenario, out: Path, frames: list[LoggedFrame], results: dict[str, Any],
-               *, lockstep: bool, wall0: float) -> RunResult:
+               *, lockstep: bool, wall0: float, jobs: SideJobs | None = None) -> RunResult:
     """Write the run directory from what a run produced: ``can.log``, ``rig.dbc``, the inputs,
     the rig's analysis (``timeseries.csv``, ``report.png``...), ``run.mcap``, ``metrics.json``.
     Shared by the multi-process rig and the in-process mode (:mod:`hil.rig.inprocess`).
 
     :param wall0: monotonic s when the run started (for ``total_wall_s``).
+    :param jobs: a second process for the figures (``hil run``), which draws them while this
+        one writes the rest; it was sent ``rig.dbc`` when the rig came up
+        (:func:`send_rig_dbc`). None: all here.
     """
+    runner: JobRunner = jobs if jobs is not None else InlineJobs()
     write_can_log(out / "can.log", frames)
-    write_rig_dbc(sc, out / "rig.dbc")
+    if jobs is None:
+        write_rig_dbc(sc, out / "rig.dbc")
     write_run_inputs(sc, out, results)
     metrics = analyzer_for(sc.plant_model).analyze(
-        RunContext(sc, frames, out, results, lockstep))
+        RunContext(sc, frames, out, results, lockstep, jobs=runner))
     metrics["run"] = {k: v for k, v in results.items() if k != "params"}
     metrics["run"]["frames_logged"] = len(frames)
     metrics["run"]["total_wall_s"] = time.monotonic() - wall0
@@ -611,6 +622,8 @@ def finish_run(sc: Scenario, out: Path, frames: list[LoggedFrame], results: dict
     if pacing:
         metrics["run"]["mcu_pacing"] = pacing
     metrics["run"]["mcap"] = write_mcap(out, metrics["run"].get("tlog_epoch_us"))
+    if jobs is not None:
+        jobs.finish()
     write_json(out / "metrics.json", metrics)
     return RunResult(out, bool(metrics["pass"]), metrics)
 
@@ -622,6 +635,14 @@ def write_run_inputs(sc: Scenario, out: Path, results: Mapping[str, Any]) -> Non
     if sc.path.is_file() and not (out / "scenario.yaml").exists():
         shutil.copyfile(sc.path, out / "scenario.yaml")
     write_json(out / "params.json", dict(results.get("params", {})))
+
+
+def send_rig_dbc(sc: Scenario, out: Path, jobs: SideJobs | None) -> None:
+    """Hand ``rig.dbc`` (it depends on the scenario alone) to the side process once the rig is
+    up, so it is written while the timeline runs; :func:`finish_run` writes it when there is
+    no side process."""
+    if jobs is not None:
+        jobs.call(write_rig_dbc, sc, out / "rig.dbc")
 
 
 def write_rig_dbc(sc: Scenario, path: Path) -> None:

@@ -23,7 +23,6 @@ H∞ phase.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
 from collections.abc import Mapping, Sequence
@@ -338,8 +337,7 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
         "pass": all(c["pass"] for c in checks.values()),
     }
     _write_timeseries(out / "timeseries.csv", t, th1, th2, r1, r2, rpm, d3, d4, hinf, twin)
-    with contextlib.suppress(ImportError):  # matplotlib missing: no figures
-        _plots(out, t, th1, th2, r1, r2, rpm, d3, d4, twin, dists, p, t_sw)
+    ctx.jobs.call(_plots, out, t, th1, th2, r1, r2, rpm, d3, d4, twin, dists, p, t_sw)
     return metrics
 
 

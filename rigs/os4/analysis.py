@@ -238,8 +238,8 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
     metrics["design"] = design_report(sc, ctx.results)
     ts = {"step": steps, "t": t, **{k: truth[k] for k in truth if k not in ("step", "t")}}
     write_timeseries_csv(out / "timeseries.csv", ts)
-    _plot(out / "report.png", sc.name, t, truth, np.array(est_t), np.array(est_v), hold,
-          None if refs is None else refs[1])
+    ctx.jobs.call(_plot, out / "report.png", sc.name, t, truth, np.array(est_t),
+                  np.array(est_v), hold, None if refs is None else refs[1])
     return metrics
 
 

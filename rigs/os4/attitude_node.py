@@ -41,15 +41,16 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from firmware_sim.eeprom import PTYPE_INT16, PTYPE_UINT8, PTYPE_UINT16, ParamDef, ParamStore
 from firmware_sim.node import Fault, McuNode, NodeState
 from firmware_sim.trig_q import body_to_euler_rates
 from hil.protocol.codec import Frame
 from rigs.os4.motor import TWO_PI, MotorParams
-from rigs.os4.plant import OS4Params
+
+if TYPE_CHECKING:  # the airframe module loads numpy; the running firmware needs neither
+    from rigs.os4.plant import OS4Params
 
 __all__ = [
     "CTRL_LQ",
@@ -105,7 +106,10 @@ def design_lq(
     :param u_max: acceptable U2/U3, N (R = 1/u_max²).
     :param u4_max: acceptable U4, N·m (about the yaw authority left at hover).
     """
-    import control  # a build-time dependency, not needed to run the firmware
+    import control  # build-time dependencies, not needed to run the firmware
+    import numpy as np
+
+    from rigs.os4.plant import OS4Params
 
     ap = airframe or OS4Params()
     out: list[tuple[tuple[float, float], tuple[complex, complex]]] = []

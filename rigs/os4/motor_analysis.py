@@ -42,5 +42,5 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
             v["requested"])) for v in results["param_set"].values())
     metrics = evaluate(sc, ts, ref, readback_ok=readback)
     metrics["design"] = design_report(sc, results)
-    write_report_png(out / "report.png", sc, ts, ref, metrics)
+    ctx.jobs.call(write_report_png, out / "report.png", sc, ts, ref, metrics)
     return metrics

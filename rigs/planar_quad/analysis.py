@@ -239,7 +239,7 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
         "x_float": fx, "z_float": fz, "theta_float": fth,
     }
     write_timeseries_csv(out / "timeseries.csv", ts)
-    _plot(out / "report.png", sc.name, ts, flt.columns(), switch)
+    ctx.jobs.call(_plot, out / "report.png", sc.name, ts, flt.columns(), switch)
     return metrics
 
 

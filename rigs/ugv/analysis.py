@@ -21,7 +21,6 @@ angle| (rad) of the run.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
 from pathlib import Path
@@ -176,8 +175,7 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
         "pass": all(c["pass"] for c in checks.values()),
     }
     _write_timeseries(out / "timeseries.csv", t, tr, twin["phi"])
-    with contextlib.suppress(ImportError):  # matplotlib missing: no figures
-        _plots(out, t, tr, twin, names[law])
+    ctx.jobs.call(_plots, out, t, tr, twin, names[law])
     return metrics
 
 
