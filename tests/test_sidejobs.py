@@ -4,6 +4,7 @@ answering a newly heard ground station at once (the start-up's last wait)."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -49,9 +50,31 @@ def test_a_job_that_fails_in_the_child_raises_its_error_in_the_run(jobs: SideJob
                                                                    tmp_path: Path) -> None:
     sc = load_scenario("os4_motor_step")
     jobs.call(write_rig_dbc, sc, tmp_path / "no such dir" / "rig.dbc")
-    with pytest.raises(ProcessError, match=r"write_rig_dbc: FileNotFoundError: .*no such dir"):
+    with pytest.raises(ProcessError,
+                       match=r"write_rig_dbc failed: FileNotFoundError: .*no such dir"):
         jobs.finish()
     assert jobs.ran_here == 0
+
+
+def test_submit_returns_the_childs_value_and_raises_its_error(jobs: SideJobs) -> None:
+    from controllers.fixedpoint.qformat import QFormat
+
+    fmt = QFormat(16, 14)
+    name = jobs.submit(QFormat.headroom_bits, fmt, 0.5)  # a method: not nameable, runs here
+    assert jobs.ran_here == 1 and name.result() == fmt.headroom_bits(0.5)
+    sc = load_scenario("os4_recovery_pd")
+    from rigs.os4.analysis import _reference
+
+    ref = jobs.submit(_reference, sc, 0.05, "modelled")
+    bad = jobs.submit(_reference, sc, 0.05, "no such fidelity")
+    got = ref.result()
+    assert jobs.ran_here == 1  # the child computed it
+    here = _reference(sc, 0.05, "modelled")
+    assert got.keys() == here.keys()
+    assert all((got[k] == here[k]).all() for k in here)  # bit for bit
+    with pytest.raises(ProcessError, match="KeyError: 'no such fidelity'"):
+        bad.result()
+    jobs.finish()  # an error already raised by result() is not raised again
 
 
 def test_jobs_the_child_did_not_do_run_here(jobs: SideJobs, tmp_path: Path) -> None:
@@ -114,6 +137,47 @@ def test_run_figures_drawn_by_the_child_equal_hil_reports_inline_ones(tmp_path: 
     assert (out / "report.png").read_bytes() == png
     write_rig_dbc(load_scenario("os4_motor_step"), tmp_path / "inline.dbc")
     assert (tmp_path / "inline.dbc").read_bytes() == dbc
+
+
+@pytest.mark.slow
+def test_os4_references_computed_during_the_timeline_equal_the_inline_ones(tmp_path: Path
+                                                                          ) -> None:
+    """``os4_recovery_pd``: the float references the second process computed while the
+    timeline ran (``rigs.os4.analysis.prepare``) give the metrics and figure that ``hil
+    report`` computes in one process."""
+    out = tmp_path / "run"
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "os4_recovery_pd",
+                           "--inprocess", "-q", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ran = json.loads((out / "metrics.json").read_text())
+    png = (out / "report.png").read_bytes()
+    assert ran["reference"]["modelled"]["rms_diff_rad"]["roll"] > 0.0
+    rep = subprocess.run([sys.executable, "-m", "hil.cli", "report", str(out)],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    rebuilt = json.loads((out / "metrics.json").read_text())
+    for m in (ran, rebuilt):
+        m.pop("run")
+        m.pop("report", None)
+    assert rebuilt == ran
+    assert (out / "report.png").read_bytes() == png
+    # and the run used them: prepare() assumed the duration the run's plant record has
+
+    class Record:
+        def call(self, fn: object, *args: object) -> None:
+            raise AssertionError("prepare only submits")
+
+        def submit(self, fn: object, *args: object) -> object:
+            return args
+
+    from rigs.os4.analysis import prepare
+
+    prep = prepare(load_scenario("os4_recovery_pd"), Record())
+    assert prep is not None
+    last_t = float((out / "plant.csv").read_text().rstrip().rsplit("\n", 1)[1].split(",")[1])
+    assert prep["duration_s"] == last_t + 0.001
 
 
 def _next_vehicle_heartbeat(sock: socket.socket, parser: object, deadline: float) -> float:

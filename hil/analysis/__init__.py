@@ -23,7 +23,7 @@ if TYPE_CHECKING:  # types only: the rig layer (scenario, outputs) imports this 
     from hil.rig.outputs import LoggedFrame
     from hil.rig.scenario import Scenario
 
-__all__ = ["ANALYZERS", "InlineJobs", "JobRunner", "RunContext", "analyzer_for",
+__all__ = ["ANALYZERS", "InlineJobs", "JobResult", "JobRunner", "RunContext", "analyzer_for",
            "check_limits", "checks_for", "known_analyzers"]
 
 # Plant model → analysis module of the shipped rigs; third-party rigs add theirs through the
@@ -46,6 +46,24 @@ class JobRunner(Protocol):
         """Run ``fn(*args)`` (a module-level function) now or later, before the run directory
         is complete."""
 
+    def submit(self, fn: Callable[..., Any], *args: Any) -> JobResult:
+        """Run ``fn(*args)`` now or in the background; its value from ``.result()``."""
+
+
+class JobResult(Protocol):
+    """A submitted job's outcome."""
+
+    def result(self) -> Any:
+        """The return value (raises what the job raised)."""
+
+
+class _Done:
+    def __init__(self, value: Any) -> None:
+        self._value = value
+
+    def result(self) -> Any:
+        return self._value
+
 
 class InlineJobs:
     """Runs each job at once, in this process (``hil report``, sweeps, benchmarks)."""
@@ -53,6 +71,10 @@ class InlineJobs:
     def call(self, fn: Callable[..., object], *args: Any) -> None:
         """``fn(*args)``, its exceptions propagating."""
         fn(*args)
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> JobResult:
+        """``fn(*args)`` now; its value from ``.result()``."""
+        return _Done(fn(*args))
 
 
 @dataclass
@@ -67,6 +89,9 @@ class RunContext:
     results: dict[str, Any] = field(default_factory=dict)
     lockstep: bool = True
     jobs: JobRunner = field(default_factory=InlineJobs)
+    #: what the analysis module's ``prepare(scenario, jobs)`` returned when the rig came up
+    #: (``hil run`` with its second process); None otherwise, and the analysis computes it all
+    prepared: Any = None
 
 
 def known_analyzers() -> dict[str, str]:

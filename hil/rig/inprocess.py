@@ -54,7 +54,7 @@ from hil.rig.orchestrator import (
     finish_run,
     gcs_action,
     gcs_side,
-    send_rig_dbc,
+    start_side_jobs,
 )
 from hil.rig.outputs import write_param_defs
 from hil.rig.procs import start_timeout_s
@@ -269,7 +269,7 @@ def run_inprocess(
         rig.close()
         run_dir.discard()
         raise
-    send_rig_dbc(sc, out, jobs)
+    prepared = start_side_jobs(sc, out, jobs)
     groups: dict[int, list[Step]] = {}
     for s in sc.timeline:
         groups.setdefault(round(s.t * sc.rate_hz), []).append(s)
@@ -300,7 +300,8 @@ def run_inprocess(
     results["exit_codes"] = {}
     results["logger_dropped"] = 0  # the ordered bus loses nothing
     results["statustext"] = statustexts
-    return finish_run(sc, out, frames, results, lockstep=True, wall0=wall0, jobs=jobs)
+    return finish_run(sc, out, frames, results, lockstep=True, wall0=wall0, jobs=jobs,
+                      prepared=prepared)
 
 
 def can_log_by_node(log: Path) -> dict[int, list[str]]:

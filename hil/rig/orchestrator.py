@@ -539,7 +539,7 @@ def run_scenario(
         rig.close()
         rig.run_dir.discard()
         raise
-    send_rig_dbc(sc, out, jobs)
+    prepared = start_side_jobs(sc, out, jobs)
     try:
         results["bus"] = rig.bus_conn
         results["cpu_placement"] = rig.placement.as_dict()
@@ -589,11 +589,13 @@ def run_scenario(
         results["logger_dropped"] = lost if isinstance(lost, int) else None
         results["exit_codes"] = rig.close()
     results["statustext"] = statustexts
-    return finish_run(sc, out, frames, results, lockstep=lockstep, wall0=wall0, jobs=jobs)
+    return finish_run(sc, out, frames, results, lockstep=lockstep, wall0=wall0, jobs=jobs,
+                      prepared=prepared)
 
 
 def finish_run(sc: Scenario, out: Path, frames: list[LoggedFrame], results: dict[str, Any],
-               *, lockstep: bool, wall0: float, jobs: SideJobs | None = None) -> RunResult:
+               *, lockstep: bool, wall0: float, jobs: SideJobs | None = None,
+               prepared: Any = None) -> RunResult:
     """Write the run directory from what a run produced: ``can.log``, ``rig.dbc``, the inputs,
     the rig's analysis (``timeseries.csv``, ``report.png``...), ``run.mcap``, ``metrics.json``.
     Shared by the multi-process rig and the in-process mode (:mod:`hil.rig.inprocess`).
@@ -601,7 +603,8 @@ def finish_run(sc: Scenario, out: Path, frames: list[LoggedFrame], results: dict
     :param wall0: monotonic s when the run started (for ``total_wall_s``).
     :param jobs: a second process for the figures (``hil run``), which draws them while this
         one writes the rest; it was sent ``rig.dbc`` when the rig came up
-        (:func:`send_rig_dbc`). None: all here.
+        (:func:`start_side_jobs`). None: all here.
+    :param prepared: what :func:`start_side_jobs` returned (``RunContext.prepared``).
     """
     runner: JobRunner = jobs if jobs is not None else InlineJobs()
     write_can_log(out / "can.log", frames)
@@ -609,7 +612,7 @@ def finish_run(sc: Scenario, out: Path, frames: list[LoggedFrame], results: dict
         write_rig_dbc(sc, out / "rig.dbc")
     write_run_inputs(sc, out, results)
     metrics = analyzer_for(sc.plant_model).analyze(
-        RunContext(sc, frames, out, results, lockstep, jobs=runner))
+        RunContext(sc, frames, out, results, lockstep, jobs=runner, prepared=prepared))
     metrics["run"] = {k: v for k, v in results.items() if k != "params"}
     metrics["run"]["frames_logged"] = len(frames)
     metrics["run"]["total_wall_s"] = time.monotonic() - wall0
@@ -637,12 +640,16 @@ def write_run_inputs(sc: Scenario, out: Path, results: Mapping[str, Any]) -> Non
     write_json(out / "params.json", dict(results.get("params", {})))
 
 
-def send_rig_dbc(sc: Scenario, out: Path, jobs: SideJobs | None) -> None:
-    """Hand ``rig.dbc`` (it depends on the scenario alone) to the side process once the rig is
-    up, so it is written while the timeline runs; :func:`finish_run` writes it when there is
-    no side process."""
-    if jobs is not None:
-        jobs.call(write_rig_dbc, sc, out / "rig.dbc")
+def start_side_jobs(sc: Scenario, out: Path, jobs: SideJobs | None) -> Any:
+    """Once the rig is up, hand the side process what depends on the scenario alone, so it is
+    done while the timeline runs: ``rig.dbc``, and whatever the rig's analysis module submits
+    in its optional ``prepare(scenario, jobs)`` (a float reference); what that returned, for
+    :func:`finish_run`. No side process: nothing (:func:`finish_run` does it all)."""
+    if jobs is None:
+        return None
+    jobs.call(write_rig_dbc, sc, out / "rig.dbc")
+    prepare = getattr(analyzer_for(sc.plant_model), "prepare", None)
+    return prepare(sc, jobs) if prepare is not None else None
 
 
 def write_rig_dbc(sc: Scenario, path: Path) -> None:

@@ -18,8 +18,10 @@ job that raised in the child raises :class:`~hil.errors.ProcessError` there, wit
 error line.
 
 Wire format, parent to child: 4-byte big-endian length, then ``pickle((job_id, "module:name",
-args))``; end of input ends the child. Child to parent, one stdout line per job:
-``hil-sidejob <id> ok`` or ``hil-sidejob <id> err <Type>: <message>``.
+args))``; end of input ends the child. Child to parent, the same framing of ``pickle((job_id,
+True, return value))`` or ``pickle((job_id, False, "Type: message"))`` per job, in order.
+:meth:`SideJobs.submit` gives the return value back (an analysis's float reference computed
+while the timeline runs); :meth:`SideJobs.call` drops it.
 """
 
 from __future__ import annotations
@@ -40,9 +42,8 @@ from typing import IO, Any
 from hil.errors import ProcessError
 from hil.lifeline import child_env, pdeathsig_preexec
 
-__all__ = ["SideJobs", "function_ref", "main"]
+__all__ = ["SideJobs", "SideResult", "function_ref", "main"]
 
-_TAG = "hil-sidejob"
 _LEN = struct.Struct(">I")
 #: modules the child imports before its first job (what the figure and DBC writers load)
 PRELOAD = ("matplotlib", "matplotlib.figure", "matplotlib.backends.backend_agg",
@@ -66,43 +67,94 @@ def _resolve(ref: str) -> Callable[..., object]:
     return fn  # type: ignore[no-any-return]
 
 
+class _Pending:
+    """One job sent to the child: what to run here if the child does not answer."""
+
+    def __init__(self, fn: Callable[..., Any], args: tuple[Any, ...], wanted: bool) -> None:
+        self.fn, self.args, self.wanted = fn, args, wanted
+        self.answered = False
+        self.ok = False
+        self.value: Any = None  # the result (ok) or the child's "Type: message" (not ok)
+
+
+class SideResult:
+    """The result of a :meth:`SideJobs.submit` job (or of :class:`hil.analysis.InlineJobs`)."""
+
+    def __init__(self, get: Callable[[], Any]) -> None:
+        self._get = get
+
+    def result(self) -> Any:
+        """The function's return value; waits for the child, or runs the job here if the
+        child is gone without answering.
+
+        :raises ProcessError: the job raised in the child (its type and message).
+        """
+        return self._get()
+
+
 class SideJobs:
     """The helper process and the jobs sent to it (see the module doc).
 
-    Use :meth:`start`, then :meth:`call` for each job, then :meth:`finish` (waits for every
-    job, runs here what the child did not do); :meth:`close` (idempotent, also the context
-    exit) ends the child if it still runs.
+    Use :meth:`start`, then :meth:`call` (a file writer) or :meth:`submit` (a value wanted
+    back) for each job, then :meth:`finish` (waits for every job, runs here what the child did
+    not do); :meth:`close` (idempotent, also the context exit) ends the child if it still runs.
 
-    :param timeout_s: longest wait in :meth:`finish` for the child's last answer, s.
+    :param timeout_s: longest wait for the child's answer to one job, s.
     """
 
     def __init__(self, proc: subprocess.Popen[bytes] | None, *, timeout_s: float = 120.0) -> None:
         self._proc = proc
         self._timeout_s = timeout_s
         self._next_id = 0
-        self._sent: dict[int, tuple[Callable[..., object], tuple[Any, ...]]] = {}
+        self._jobs: dict[int, _Pending] = {}
         self._closed = False
+        self._gone = proc is None  # the child's output ended (set by the reader thread)
+        self._cond = threading.Condition()
         self.ran_here = 0  #: jobs run in this process (no child, or it did not confirm them)
         # a job's arguments (time series) exceed the pipe's buffer: a thread writes them, so
-        # call() returns while the child still works on the previous job
+        # call() returns while the child still works on the previous job; another reads the
+        # answers as they come
         self._out: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
-        self._feeder: threading.Thread | None = None
-        if proc is not None and proc.stdin is not None:
-            self._feeder = threading.Thread(target=self._feed, args=(proc.stdin,),
-                                            name="hil-sidejobs-feed", daemon=True)
-            self._feeder.start()
+        self._threads: list[threading.Thread] = []
+        if proc is not None and proc.stdin is not None and proc.stdout is not None:
+            self._threads = [
+                threading.Thread(target=self._feed, args=(proc.stdin,),
+                                 name="hil-sidejobs-feed", daemon=True),
+                threading.Thread(target=self._read, args=(proc.stdout,),
+                                 name="hil-sidejobs-read", daemon=True)]
+            for t in self._threads:
+                t.start()
 
     def _feed(self, stdin: IO[bytes]) -> None:
-        with contextlib.suppress(OSError, ValueError):  # the child is gone: finish() copes
+        with contextlib.suppress(OSError, ValueError):  # the child is gone: the reader sees it
             while (chunk := self._out.get()) is not None:
                 stdin.write(chunk)
                 stdin.flush()
         with contextlib.suppress(OSError, ValueError):
             stdin.close()  # the child's end of input
 
+    def _read(self, stdout: IO[bytes]) -> None:
+        try:
+            while (head := _read_exact(stdout, _LEN.size)) is not None:
+                body = _read_exact(stdout, _LEN.unpack(head)[0])
+                if body is None:
+                    break
+                job, ok, value = pickle.loads(body)
+                with self._cond:
+                    p = self._jobs.get(job)
+                    if p is not None:
+                        p.answered, p.ok, p.value = True, bool(ok), value
+                    self._cond.notify_all()
+        except (OSError, ValueError, pickle.UnpicklingError, EOFError):
+            pass
+        finally:
+            with self._cond:
+                self._gone = True
+                self._cond.notify_all()
+
     @classmethod
     def start(cls, *, timeout_s: float = 120.0) -> SideJobs:
-        """Start the child; if it cannot be started, every job runs here at :meth:`call`."""
+        """Start the child; if it cannot be started, every job runs here at once."""
         try:
             proc: subprocess.Popen[bytes] | None = subprocess.Popen(
                 [sys.executable, "-m", "hil.rig.sidejobs"], stdin=subprocess.PIPE,
@@ -117,66 +169,79 @@ class SideJobs:
         return self._proc.pid if self._proc is not None else None
 
     def call(self, fn: Callable[..., object], *args: Any) -> None:
-        """Send ``fn(*args)`` to the child; run it here when that is not possible."""
+        """Send ``fn(*args)`` to the child (its result is dropped, an error raises at
+        :meth:`finish`); run it here when that is not possible."""
+        self._send(fn, args, wanted=False)
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> SideResult:
+        """Send ``fn(*args)`` to the child; its return value comes back pickled."""
+        job = self._send(fn, args, wanted=True)
+        if isinstance(job, SideResult):
+            return job
+        return SideResult(lambda: self._wait(job))
+
+    def _send(self, fn: Callable[..., Any], args: tuple[Any, ...], *, wanted: bool
+              ) -> int | SideResult:
         if self._closed:
             raise ProcessError("side jobs already finished")
         ref = function_ref(fn)
-        proc = self._proc
-        if ref is None or proc is None or proc.stdin is None or proc.poll() is not None:
+        payload = None
+        if ref is not None and not self._gone:
+            with contextlib.suppress(pickle.PicklingError, TypeError, AttributeError):
+                payload = pickle.dumps((self._next_id, ref, args),
+                                       protocol=pickle.HIGHEST_PROTOCOL)
+        if payload is None:  # no child, or the job cannot go there: here, now
             self.ran_here += 1
-            fn(*args)
-            return
+            value = fn(*args)
+            return SideResult(lambda: value)
         job = self._next_id
         self._next_id += 1
-        try:
-            payload = pickle.dumps((job, ref, args), protocol=pickle.HIGHEST_PROTOCOL)
-        except (pickle.PicklingError, TypeError, AttributeError):
-            self.ran_here += 1
-            fn(*args)
-            return
-        self._sent[job] = (fn, args)
+        with self._cond:
+            self._jobs[job] = _Pending(fn, args, wanted)
         self._out.put(_LEN.pack(len(payload)) + payload)
+        return job
+
+    def _wait(self, job: int) -> Any:
+        """The answer to ``job``; run here if the child went without answering it."""
+        p = self._jobs[job]
+        with self._cond:
+            if not self._cond.wait_for(lambda: p.answered or self._gone, self._timeout_s):
+                raise ProcessError(f"side jobs: no answer within {self._timeout_s:g} s")
+        if not p.answered:
+            p.answered, p.ok = True, True
+            self.ran_here += 1
+            p.value = p.fn(*p.args)
+        if not p.ok:
+            raise ProcessError(f"side job {p.fn.__module__}.{p.fn.__qualname__} failed: "
+                               f"{p.value}")
+        return p.value
 
     def finish(self) -> None:
         """Wait for the child's answers and run here the jobs it did not confirm.
 
-        :raises ProcessError: a job raised in the child (its type and message), or the child
-            gave no answer within ``timeout_s``.
+        :raises ProcessError: a :meth:`call` job raised in the child (its type and message),
+            or the child gave no answer within ``timeout_s``.
         """
         if self._closed:
             return
         self._closed = True
-        proc, done, errors = self._proc, set(), []
-        if proc is not None:
-            self._out.put(None)
-            if self._feeder is not None:
-                self._feeder.join(self._timeout_s)
-            proc.stdin = None  # the feeder closed it (or the child is gone); only read now
+        self._out.put(None)  # end of input: the child exits after its last job
+        errors = []
+        for job, p in sorted(self._jobs.items()):
             try:
-                out, _ = proc.communicate(timeout=self._timeout_s)
+                self._wait(job)
+            except ProcessError as exc:
+                if not p.wanted:
+                    errors.append(str(exc))
+        proc = self._proc
+        if proc is not None:
+            try:
+                proc.wait(self._timeout_s)
             except subprocess.TimeoutExpired:
                 proc.kill()
-                proc.communicate()
-                raise ProcessError(f"side jobs: no answer within {self._timeout_s:g} s "
-                                   f"({len(self._sent)} job(s) sent)") from None
-            for line in out.decode("utf-8", "replace").splitlines():
-                parts = line.split(" ", 3)
-                if len(parts) < 3 or parts[0] != _TAG or not parts[1].isdigit():
-                    continue
-                job = int(parts[1])
-                if parts[2] == "ok":
-                    done.add(job)
-                elif parts[2] == "err" and job in self._sent:
-                    done.add(job)
-                    fn = self._sent[job][0]
-                    errors.append(f"{fn.__module__}.{fn.__qualname__}: "
-                                  f"{parts[3] if len(parts) > 3 else '?'}")
-        for job, (fn, args) in self._sent.items():
-            if job not in done:
-                self.ran_here += 1
-                fn(*args)
+                proc.wait()
         if errors:
-            raise ProcessError("side job failed: " + "; ".join(errors))
+            raise ProcessError("; ".join(errors))
 
     def close(self) -> None:
         """End the child if it still runs (idempotent); unfinished jobs are dropped."""
@@ -188,8 +253,8 @@ class SideJobs:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        if self._feeder is not None:
-            self._feeder.join()  # its write fails once the child is gone
+        for t in self._threads:
+            t.join()  # the writer fails and the reader ends once the child is gone
         if proc.stdout is not None:
             with contextlib.suppress(OSError):
                 proc.stdout.close()
@@ -216,7 +281,8 @@ def main() -> int:
     """The child: wait for the first job, preload (the rig has started by then, so the import
     does not compete with the rig's own processes starting), then run each job read from stdin
     until end of input."""
-    stdin, stdout = sys.stdin.buffer, sys.stdout
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # a job's prints must not mix with the answers
     preloaded = False
     while (head := _read_exact(stdin, _LEN.size)) is not None:
         body = _read_exact(stdin, _LEN.unpack(head)[0])
@@ -229,12 +295,15 @@ def main() -> int:
                     importlib.import_module(mod)
         job, ref, args = pickle.loads(body)
         try:
-            _resolve(ref)(*args)
+            answer = (job, True, _resolve(ref)(*args))
         except Exception as exc:  # reported to the parent, which raises it as ProcessError
             msg = " ".join(str(exc).split()) or traceback.format_exc(limit=1).strip()
-            stdout.write(f"{_TAG} {job} err {type(exc).__name__}: {msg}\n")
-        else:
-            stdout.write(f"{_TAG} {job} ok\n")
+            answer = (job, False, f"{type(exc).__name__}: {msg}")
+        try:
+            data = pickle.dumps(answer, protocol=pickle.HIGHEST_PROTOCOL)
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:
+            data = pickle.dumps((job, False, f"result not picklable: {exc}"))
+        stdout.write(_LEN.pack(len(data)) + data)
         stdout.flush()
     return 0
 

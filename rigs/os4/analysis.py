@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.analysis import RunContext
+from hil.analysis import JobRunner, RunContext
 from hil.analysis.metrics import rms
 from hil.protocol.codec import BadFrame, Codec
 from hil.rig.outputs import write_timeseries_csv
@@ -100,25 +100,51 @@ def _node_params(sc: Any, hold: float) -> dict[int, dict[str, float]]:
     return out
 
 
+_FIDELITIES = (("modelled", RIG), ("ideal", IDEAL))
+
+
+def _reference(sc: Any, duration_s: float, kind: str) -> dict[str, np.ndarray]:
+    """One float reference of ``sc`` over ``duration_s`` s (``kind``: modelled or ideal)."""
+    pp = dict(sc.plant_params)
+    params = _node_params(sc, float(pp.get("hold_s", 0.5)))
+    return os4_reference(pp, params, duration_s=duration_s, period_s=sc.period_s,
+                         fidelity=dict(_FIDELITIES)[kind], seed=int(pp.get("seed", 1)))
+
+
+def prepare(sc: Any, jobs: JobRunner) -> dict[str, Any] | None:
+    """Submit the float references of a run that records every step (they depend on the
+    scenario alone), so ``hil run``'s second process computes them while the timeline runs;
+    :func:`float_references` uses them when the run's duration is the one assumed here."""
+    if dict(sc.plant_params).get("imu_fault") is not None:
+        return None
+    duration = round((sc.steps - 1) * sc.period_s, 9) + sc.period_s  # plant.csv's last t
+    return {"duration_s": duration,
+            "series": {kind: jobs.submit(_reference, sc, duration, kind)
+                       for kind, _ in _FIDELITIES}}
+
+
 def float_references(
     sc: Any, t: np.ndarray, truth: Mapping[str, np.ndarray], *, hold: float, band: float,
-    init: Sequence[float],
+    init: Sequence[float], prepared: Mapping[str, Any] | None = None,
 ) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]] | None:
     """The run's float references (:func:`rigs.os4.float_reference.os4_reference`): the
     modelled rig (:data:`~rigs.os4.float_reference.RIG`) and the paper's ideal loop
     (:data:`~rigs.os4.float_reference.IDEAL`), their settling (2 % and ``band``), overshoot,
     and the RMS of HIL minus each per axis over the recovery (rad). None when the scenario is
-    outside the reference (IMU faults)."""
+    outside the reference (IMU faults). ``prepared``: what :func:`prepare` submitted (used
+    when its duration is this run's)."""
     pp = dict(sc.plant_params)
     if pp.get("imu_fault") is not None:
         return None
-    params = _node_params(sc, hold)
+    duration = float(t[-1]) + sc.period_s
+    if prepared is not None and prepared["duration_s"] != duration:
+        prepared = None  # the run stopped early: compute over its own duration
     metrics: dict[str, Any] = {}
     series: dict[str, dict[str, np.ndarray]] = {}
     after = t >= hold - 1e-9
-    for kind, fid in (("modelled", RIG), ("ideal", IDEAL)):
-        ref = os4_reference(pp, params, duration_s=float(t[-1]) + sc.period_s,
-                            period_s=sc.period_s, fidelity=fid, seed=int(pp.get("seed", 1)))
+    for kind, fid in _FIDELITIES:
+        ref = (prepared["series"][kind].result() if prepared is not None
+               else _reference(sc, duration, kind))
         series[kind] = ref
         axes: dict[str, Any] = {}
         diff: dict[str, float] = {}
@@ -166,7 +192,8 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
         metrics["axes"][LABELS[ax]] = recovery_metrics(t, truth[ax], t0=hold, band=band,
                                                        initial=a0 if a0 else 1.0)
         metrics["axes"][LABELS[ax]].update(paper_settling(t, truth[ax], t0=hold, initial=a0))
-    refs = float_references(sc, t, truth, hold=hold, band=band, init=init)
+    refs = float_references(sc, t, truth, hold=hold, band=band, init=init,
+                            prepared=ctx.prepared)
     if refs is not None:
         metrics["reference"] = refs[0]
     omegas = np.vstack([truth[f"Omega{i}"] for i in range(1, 5)])
