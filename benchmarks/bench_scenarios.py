@@ -89,6 +89,8 @@ def _role(pid: int) -> str:
     words = [a.decode(errors="replace") for a in args]
     if "run" in words:
         return "hil run"
+    if "hil.rig.sidejobs" in words:
+        return "side jobs"
     for i, w in enumerate(words):
         if w == "mcu" and "--node" in words:
             return f"node{words[words.index('--node') + 1]}"

@@ -140,20 +140,20 @@ def test_run_figures_drawn_by_the_child_equal_hil_reports_inline_ones(tmp_path: 
 
 
 @pytest.mark.slow
-def test_os4_references_computed_during_the_timeline_equal_the_inline_ones(tmp_path: Path
-                                                                          ) -> None:
-    """``os4_recovery_pd``: the float references the second process computed while the
-    timeline ran (``rigs.os4.analysis.prepare``) give the metrics and figure that ``hil
-    report`` computes in one process."""
+@pytest.mark.parametrize("scenario", ["os4_recovery_pd", "ugv_tri_rotor_rfl", "cmg_ecp750"])
+def test_prepared_references_equal_the_inline_ones(scenario: str, tmp_path: Path) -> None:
+    """The float references and twins the second process computed while the timeline ran
+    (the analysis modules' ``prepare``) give the metrics and figures that ``hil report``
+    computes in one process, and the run did use them (their length is the run's)."""
     out = tmp_path / "run"
     env = {**os.environ, "MPLBACKEND": "Agg"}
-    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "os4_recovery_pd",
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", scenario,
                            "--inprocess", "-q", "--out", str(out)],
                           capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     ran = json.loads((out / "metrics.json").read_text())
-    png = (out / "report.png").read_bytes()
-    assert ran["reference"]["modelled"]["rms_diff_rad"]["roll"] > 0.0
+    pngs = {f.name: f.read_bytes() for f in sorted(out.glob("*.png"))}
+    assert pngs
     rep = subprocess.run([sys.executable, "-m", "hil.cli", "report", str(out)],
                          capture_output=True, text=True, timeout=300, env=env)
     assert rep.returncode == 0, rep.stderr[-2000:]
@@ -162,8 +162,7 @@ def test_os4_references_computed_during_the_timeline_equal_the_inline_ones(tmp_p
         m.pop("run")
         m.pop("report", None)
     assert rebuilt == ran
-    assert (out / "report.png").read_bytes() == png
-    # and the run used them: prepare() assumed the duration the run's plant record has
+    assert {f.name: f.read_bytes() for f in sorted(out.glob("*.png"))} == pngs
 
     class Record:
         def call(self, fn: object, *args: object) -> None:
@@ -172,12 +171,15 @@ def test_os4_references_computed_during_the_timeline_equal_the_inline_ones(tmp_p
         def submit(self, fn: object, *args: object) -> object:
             return args
 
-    from rigs.os4.analysis import prepare
+    from hil.analysis import analyzer_for
 
-    prep = prepare(load_scenario("os4_recovery_pd"), Record())
-    assert prep is not None
-    last_t = float((out / "plant.csv").read_text().rstrip().rsplit("\n", 1)[1].split(",")[1])
-    assert prep["duration_s"] == last_t + 0.001
+    sc = load_scenario(scenario)
+    prep = analyzer_for(sc.plant_model).prepare(sc, Record())
+    rows = (out / "plant.csv").read_text().rstrip().split("\n")[1:]
+    if "duration_s" in prep:  # OS4: the record's last t plus one period
+        assert prep["duration_s"] == float(rows[-1].split(",")[1]) + sc.period_s
+    else:  # CMG, UGV: the steps the analysis uses
+        assert prep["steps"] == min(len(rows), sc.steps)
 
 
 def _next_vehicle_heartbeat(sock: socket.socket, parser: object, deadline: float) -> float:

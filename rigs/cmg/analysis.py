@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from hil.analysis import RunContext, check_limits
+from hil.analysis import JobRunner, RunContext, check_limits
 from hil.protocol.codec import BadFrame, Codec
 
 __all__ = [
@@ -220,6 +220,19 @@ def design_report() -> dict[str, Any]:
     return d
 
 
+def _scenario_twin(sc: Any, n: int) -> TwinRun:
+    """The float twin of scenario ``sc`` over ``n`` steps (what :func:`analyze` compares)."""
+    node = int(sc.plant_params.get("node", sc.nodes[0].id))
+    sched = param_schedule(sc.timeline, node, sc.rate_hz)
+    return run_twin(sc.plant_params, sched, n, process_period(sc.rate_hz), ctrl=1, node=node)
+
+
+def prepare(sc: Any, jobs: JobRunner) -> dict[str, Any]:
+    """Submit the float twin of a run that records every step (it depends on the scenario
+    alone), so ``hil run``'s second process computes it while the timeline runs."""
+    return {"steps": sc.steps, "twin": jobs.submit(_scenario_twin, sc, sc.steps)}
+
+
 def analyze(ctx: RunContext) -> dict[str, Any]:
     """Time series, float twin, metrics, checks and the report PNGs (see the module doc)."""
     from rigs.cmg.firmware import REF_FRAC
@@ -240,7 +253,9 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
     hinf = (flags.astype(int) & 4) != 0
     p = CMGParams()
     sched = param_schedule(sc.timeline, node, sc.rate_hz)
-    twin = run_twin(sc.plant_params, sched, n, period, ctrl=1, node=node)
+    prep = ctx.prepared
+    twin = prep["twin"].result() if prep is not None and prep["steps"] == n else \
+        _scenario_twin(sc, n)
     # reference steps from the schedule (REF1/REF2 writes), in rad
     q = 1.0 / (1 << REF_FRAC)
     ref_steps: list[tuple[int, float, float]] = []  # (axis, t, target)

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from hil.analysis import RunContext, check_limits
+from hil.analysis import JobRunner, RunContext, check_limits
 
 __all__ = ["CHECKS", "analyze", "ctrl_of", "mse_readings", "settling_time"]
 
@@ -113,10 +113,22 @@ def design_report(law: int) -> dict[str, Any]:
     return out
 
 
-def analyze(ctx: RunContext) -> dict[str, Any]:
-    """Time series, twins, metrics, checks and the figures (see the module docstring)."""
+def _scenario_twin(sc: Any, n: int) -> Any:
+    """The twin of scenario ``sc`` over ``n`` steps (fixed-point controller, float plant)."""
     from rigs.ugv.twin import run_twin
 
+    return run_twin(dict(sc.plant_params), n, 1.0 / sc.rate_hz, ctrl=ctrl_of(sc.timeline),
+                    impl=1)
+
+
+def prepare(sc: Any, jobs: JobRunner) -> dict[str, Any]:
+    """Submit the twin of a run that records every step (it depends on the scenario alone),
+    so ``hil run``'s second process computes it while the timeline runs."""
+    return {"steps": sc.steps, "twin": jobs.submit(_scenario_twin, sc, sc.steps)}
+
+
+def analyze(ctx: RunContext) -> dict[str, Any]:
+    """Time series, twins, metrics, checks and the figures (see the module docstring)."""
     sc, out, results = ctx.scenario, ctx.out, ctx.results
     truth = _read_truth(out / "plant.csv")
     n = min(len(truth.get("phi", [])), sc.steps)
@@ -127,7 +139,9 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
     law = ctrl_of(sc.timeline)
     pp = dict(sc.plant_params)
     dist = dict(pp.get("disturbance", {}))
-    twin = run_twin(pp, n, period, ctrl=law, impl=1)
+    prep = ctx.prepared
+    twin = prep["twin"].result() if prep is not None and prep["steps"] == n else \
+        _scenario_twin(sc, n)
     phi0 = float(pp.get("phi0", 0.18))
     o0, o1 = float(dist.get("out_t0", 10.0)), float(dist.get("out_t1", 12.0))
     a0, a1 = float(dist.get("act_t0", 15.0)), float(dist.get("act_t1", 17.0))
