@@ -140,7 +140,8 @@ def test_run_figures_drawn_by_the_child_equal_hil_reports_inline_ones(tmp_path: 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["os4_recovery_pd", "ugv_tri_rotor_rfl", "cmg_ecp750"])
+@pytest.mark.parametrize("scenario", ["os4_recovery_pd", "ugv_tri_rotor_rfl", "cmg_ecp750",
+                                      "planar_quad_payload"])
 def test_prepared_references_equal_the_inline_ones(scenario: str, tmp_path: Path) -> None:
     """The float references and twins the second process computed while the timeline ran
     (the analysis modules' ``prepare``) give the metrics and figures that ``hil report``
@@ -176,8 +177,11 @@ def test_prepared_references_equal_the_inline_ones(scenario: str, tmp_path: Path
     sc = load_scenario(scenario)
     prep = analyzer_for(sc.plant_model).prepare(sc, Record())
     rows = (out / "plant.csv").read_text().rstrip().split("\n")[1:]
-    if "duration_s" in prep:  # OS4: the record's last t plus one period
-        assert prep["duration_s"] == float(rows[-1].split(",")[1]) + sc.period_s
+    last_t = float(rows[-1].split(",")[1])
+    if sc.plant_model == "os4_bench":  # the record's last t plus one period
+        assert prep["duration_s"] == last_t + sc.period_s
+    elif "duration_s" in prep:  # planar quadrotor: the record's last t
+        assert prep["duration_s"] == last_t
     else:  # CMG, UGV: the steps the analysis uses
         assert prep["steps"] == min(len(rows), sc.steps)
 

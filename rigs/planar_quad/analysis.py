@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.analysis import RunContext
+from hil.analysis import JobRunner, RunContext
 from hil.analysis.metrics import rms
 from hil.protocol.codec import BadFrame, Codec
 from hil.rig.outputs import write_timeseries_csv
@@ -151,10 +151,26 @@ def _estimates(ctx: RunContext, fc: int, steps: np.ndarray) -> dict[str, np.ndar
     return out
 
 
+def _float_twin(sc: Any, duration_s: float) -> Any:
+    """The float twin of scenario ``sc`` over ``duration_s`` s (same plant, gains, estimates
+    and sensor words; :func:`rigs.planar_quad.sim.simulate`)."""
+    from rigs.planar_quad.sim import simulate
+
+    fcs = fc_settings(sc)
+    return simulate(duration_s, sc.period_s, fixed=False, gains=fcs["gains"],
+                    plant_params=dict(sc.plant_params), est0=fcs["est0"], t0_s=fcs["t0_s"])
+
+
+def prepare(sc: Any, jobs: JobRunner) -> dict[str, Any]:
+    """Submit the float twin of a run that records every step (it depends on the scenario
+    alone), so ``hil run``'s second process computes it while the timeline runs."""
+    duration = round((sc.steps - 1) * sc.period_s, 9)  # plant.csv's last t
+    return {"duration_s": duration, "twin": jobs.submit(_float_twin, sc, duration)}
+
+
 def analyze(ctx: RunContext) -> dict[str, Any]:
     """Metrics, checks, ``timeseries.csv`` and ``report.png`` of one run."""
     from rigs.planar_quad.fixed import formats
-    from rigs.planar_quad.sim import simulate
 
     sc, out = ctx.scenario, ctx.out
     truth = _read_truth(out / "plant.csv")
@@ -184,8 +200,9 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
                            "switch_t_s": switch, "rate_hz": 1.0 / sc.period_s}
     # the float twin, same plant, gains, estimates, sensor words
     duration = float(t[-1])
-    flt = simulate(duration, sc.period_s, fixed=False, gains=gains, plant_params=pp,
-                   est0=fcs["est0"], t0_s=fcs["t0_s"])
+    prep = ctx.prepared
+    flt = prep["twin"].result() if prep is not None and prep["duration_s"] == duration else \
+        _float_twin(sc, duration)
     # simulate()'s row k is the state at (k+1)·dt; the HIL row for step k+1
     fx = np.interp(t, flt.t, flt.state[:, 0], left=truth["x"][0])
     fz = np.interp(t, flt.t, flt.state[:, 1], left=truth["z"][0])
