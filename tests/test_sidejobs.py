@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from gateway.testing import GatewayRig, encoder, pack
 from hil.errors import ProcessError
-from hil.rig.orchestrator import write_rig_dbc
+from hil.rig.finish import write_rig_dbc
 from hil.rig.scenario import load_scenario
 from hil.rig.sidejobs import SideJobs, function_ref
 
@@ -97,7 +97,7 @@ def test_a_function_the_child_cannot_name_runs_here(jobs: SideJobs, tmp_path: Pa
         out.write_text(text)
 
     assert function_ref(local) is None and function_ref(Path.write_text) is None
-    assert function_ref(write_rig_dbc) == "hil.rig.orchestrator:write_rig_dbc"
+    assert function_ref(write_rig_dbc) == "hil.rig.finish:write_rig_dbc"
     jobs.call(local, "drawn here")
     assert out.read_text() == "drawn here" and jobs.ran_here == 1
     jobs.finish()

@@ -269,7 +269,7 @@ def run_inprocess(
         rig.close()
         run_dir.discard()
         raise
-    prepared = start_side_jobs(sc, out, jobs)
+    side = start_side_jobs(sc, out, jobs)
     groups: dict[int, list[Step]] = {}
     for s in sc.timeline:
         groups.setdefault(round(s.t * sc.rate_hz), []).append(s)
@@ -301,7 +301,7 @@ def run_inprocess(
     results["logger_dropped"] = 0  # the ordered bus loses nothing
     results["statustext"] = statustexts
     return finish_run(sc, out, frames, results, lockstep=True, wall0=wall0, jobs=jobs,
-                      prepared=prepared)
+                      side=side)
 
 
 def can_log_by_node(log: Path) -> dict[int, list[str]]:

@@ -15,19 +15,16 @@ import contextlib
 import json
 import logging
 import os
-import shutil
 import signal
 import threading
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import can
 
-from hil.analysis import InlineJobs, JobRunner, RunContext, analyzer_for
 from hil.bus.connection import open_bus
 from hil.bus.loopback import HubProcess
 from hil.bus.mesh import MeshChannel
@@ -36,14 +33,17 @@ from hil.cliargs import RunDir
 from hil.errors import ConfigError, HilError, PeerTimeoutError, ProcessError
 from hil.plants.runner import FREE_RUN, SimCommand, SimState
 from hil.protocol.codec import Codec, Frame
-from hil.rig.gcs import LOCKSTEP_PATIENCE, GroundStation
-from hil.rig.outputs import (
-    LoggedFrame,
-    write_can_log,
-    write_json,
-    write_param_defs,
-    write_timebase,
+from hil.rig.finish import (
+    RunResult,
+    SideStart,
+    finish_run,
+    start_side_jobs,
+    write_mcap,
+    write_rig_dbc,
+    write_run_inputs,
 )
+from hil.rig.gcs import LOCKSTEP_PATIENCE, GroundStation
+from hil.rig.outputs import LoggedFrame, write_param_defs, write_timebase
 from hil.rig.placement import CpuPlan, plan_cpus
 from hil.rig.procs import ProcessGroup, start_timeout_s
 from hil.rig.scenario import RunSettings, Scenario, Step
@@ -52,7 +52,8 @@ from hil.rig.schema import action_arg
 if TYPE_CHECKING:
     from hil.rig.sidejobs import SideJobs
 
-__all__ = ["BusLogger", "Rig", "RunResult", "run_scenario"]
+__all__ = ["BusLogger", "Rig", "RunResult", "SideStart", "finish_run", "run_scenario",
+           "start_side_jobs", "write_mcap", "write_rig_dbc", "write_run_inputs"]
 
 log = logging.getLogger(__name__)
 
@@ -198,15 +199,6 @@ class BusLogger:
         if self._thread.is_alive():
             self._thread.join(2.0)
         self.bus.shutdown()
-
-
-@dataclass
-class RunResult:
-    """What a run produced."""
-
-    out_dir: Path
-    passed: bool
-    metrics: dict[str, Any] = field(default_factory=dict)
 
 
 class Rig:
@@ -539,7 +531,7 @@ def run_scenario(
         rig.close()
         rig.run_dir.discard()
         raise
-    prepared = start_side_jobs(sc, out, jobs)
+    side = start_side_jobs(sc, out, jobs if lockstep else None)
     try:
         results["bus"] = rig.bus_conn
         results["cpu_placement"] = rig.placement.as_dict()
@@ -590,87 +582,7 @@ def run_scenario(
         results["exit_codes"] = rig.close()
     results["statustext"] = statustexts
     return finish_run(sc, out, frames, results, lockstep=lockstep, wall0=wall0, jobs=jobs,
-                      prepared=prepared)
-
-
-def finish_run(sc: Scenario, out: Path, frames: list[LoggedFrame], results: dict[str, Any],
-               *, lockstep: bool, wall0: float, jobs: SideJobs | None = None,
-               prepared: Any = None) -> RunResult:
-    """Write the run directory from what a run produced: ``can.log``, ``rig.dbc``, the inputs,
-    the rig's analysis (``timeseries.csv``, ``report.png``...), ``run.mcap``, ``metrics.json``.
-    Shared by the multi-process rig and the in-process mode (:mod:`hil.rig.inprocess`).
-
-    :param wall0: monotonic s when the run started (for ``total_wall_s``).
-    :param jobs: a second process for the figures (``hil run``), which draws them while this
-        one writes the rest; it was sent ``rig.dbc`` when the rig came up
-        (:func:`start_side_jobs`). None: all here.
-    :param prepared: what :func:`start_side_jobs` returned (``RunContext.prepared``).
-    """
-    runner: JobRunner = jobs if jobs is not None else InlineJobs()
-    write_can_log(out / "can.log", frames)
-    if jobs is None:
-        write_rig_dbc(sc, out / "rig.dbc")
-    write_run_inputs(sc, out, results)
-    metrics = analyzer_for(sc.plant_model).analyze(
-        RunContext(sc, frames, out, results, lockstep, jobs=runner, prepared=prepared))
-    metrics["run"] = {k: v for k, v in results.items() if k != "params"}
-    metrics["run"]["frames_logged"] = len(frames)
-    metrics["run"]["total_wall_s"] = time.monotonic() - wall0
-    metrics["run"]["params_fetched"] = len(results.get("params", {}))
-    pacing = {}
-    for n in sc.nodes:  # real time: each MCU's tick lateness and overruns (written at exit)
-        f = out / f"mcu{n.id}_pacing.json"
-        if f.exists():
-            pacing[f"node{n.id}"] = json.loads(f.read_text())
-    if pacing:
-        metrics["run"]["mcu_pacing"] = pacing
-    metrics["run"]["mcap"] = write_mcap(out, metrics["run"].get("tlog_epoch_us"))
-    if jobs is not None:
-        jobs.finish()
-    write_json(out / "metrics.json", metrics)
-    return RunResult(out, bool(metrics["pass"]), metrics)
-
-
-def write_run_inputs(sc: Scenario, out: Path, results: Mapping[str, Any]) -> None:
-    """What ``hil report`` needs besides the logs: ``scenario.yaml`` (a copy of the scenario
-    file that ran) and ``params.json`` (the parameters the ground station fetched at the
-    start, in their units)."""
-    if sc.path.is_file() and not (out / "scenario.yaml").exists():
-        shutil.copyfile(sc.path, out / "scenario.yaml")
-    write_json(out / "params.json", dict(results.get("params", {})))
-
-
-def start_side_jobs(sc: Scenario, out: Path, jobs: SideJobs | None) -> Any:
-    """Once the rig is up, hand the side process what depends on the scenario alone, so it is
-    done while the timeline runs: ``rig.dbc``, and whatever the rig's analysis module submits
-    in its optional ``prepare(scenario, jobs)`` (a float reference); what that returned, for
-    :func:`finish_run`. No side process: nothing (:func:`finish_run` does it all)."""
-    if jobs is None:
-        return None
-    jobs.call(write_rig_dbc, sc, out / "rig.dbc")
-    prepare = getattr(analyzer_for(sc.plant_model), "prepare", None)
-    return prepare(sc, jobs) if prepare is not None else None
-
-
-def write_rig_dbc(sc: Scenario, path: Path) -> None:
-    """``rig.dbc``: the protocol expanded to the scenario's node IDs (stock tools decode
-    ``can.log`` with it, no mask); per-tick frames carry the tick period as their cycle time."""
-    from hil.protocol.rigdbc import rig_dbc_text
-
-    nodes = {n.id: n.firmware for n in sc.nodes}
-    path.write_text(rig_dbc_text(nodes, period_ms=1000.0 / sc.rate_hz), encoding="utf-8")
-
-
-def write_mcap(out: Path, tlog_epoch_us: int | None = None) -> dict[str, Any]:
-    """``run.mcap`` from the run directory's logs; what was written and how long it took.
-    ``tlog_epoch_us`` (lockstep: ``run.tlog_epoch_us``) puts the MAVLink channels on can.log's
-    time base."""
-    from hil.artifacts.mcapfile import write_run_mcap
-
-    t0 = time.monotonic()
-    s = write_run_mcap(out, tlog_epoch_us=tlog_epoch_us)
-    return {"file": s.path.name, "can_frames": s.can_frames, "can_bad": s.can_bad,
-            "mavlink": s.mavlink, "plant_rows": s.plant_rows, "write_s": time.monotonic() - t0}
+                      side=side)
 
 
 def _sleep_until(deadline: float) -> None:
