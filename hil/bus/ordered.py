@@ -11,6 +11,11 @@ of the queue, so every member sees one global order and the whole exchange finis
 In one thread nothing can arrive later: a member made with ``starve`` raises that exception
 when ``recv`` with a timeout finds its FIFO empty (the lockstep barrier would otherwise wait out
 its timeout for a frame no one will send); ``recv(timeout=0)`` returns None.
+
+Routing: which members take a frame depends only on its ID and ID format, so the medium keeps,
+per ``(arbitration ID, extended)``, the accepting members in join order (:meth:`OrderedBus.route`,
+the filter rule of :meth:`OrderedBus.route_reference` evaluated once per ID), and forgets them
+whenever a member joins, leaves or changes its filters.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ class OrderedBus:
         self.members: list[OrderedMember] = []
         self._queue: deque[tuple[can.Message, OrderedMember]] = deque()
         self._delivering = False
+        #: (arbitration ID, extended) → the members that accept it, in join order
+        self._routes: dict[tuple[int, bool], tuple[OrderedMember, ...]] = {}
         #: frames sent so far
         self.frames = 0
 
@@ -42,7 +49,28 @@ class OrderedBus:
         """
         m = OrderedMember(self, on_frame, starve)
         self.members.append(m)
+        self._routes.clear()
         return m
+
+    def forget_routes(self) -> None:
+        """Drop the routing table (a member joined, left or changed its filters)."""
+        self._routes.clear()
+
+    def route_reference(self, aid: int, extended: bool) -> tuple[OrderedMember, ...]:
+        """The members whose filters accept a frame with this ID, in join order, evaluated
+        filter by filter (python-can's rule, see :meth:`OrderedMember._apply_filters`)."""
+        return tuple(
+            member for member in self.members
+            if member.accepts is None or any(aid & mask == cid and (e is None or e == extended)
+                                             for cid, mask, e in member.accepts))
+
+    def route(self, aid: int, extended: bool) -> tuple[OrderedMember, ...]:
+        """:meth:`route_reference`, computed once per ``(aid, extended)`` and kept."""
+        key = (aid, bool(extended))
+        members = self._routes.get(key)
+        if members is None:
+            members = self._routes[key] = self.route_reference(aid, key[1])
+        return members
 
     def _send(self, msg: can.Message, sender: OrderedMember) -> None:
         self.frames += 1
@@ -51,17 +79,21 @@ class OrderedBus:
             return  # sent from a callback: delivered by the loop below, in order
         self._delivering = True
         try:
-            queue = self._queue
+            queue, routes, route = self._queue, self._routes, self.route
             while queue:
                 m, src = queue.popleft()
-                aid, ext = m.arbitration_id, m.is_extended_id
-                for member in self.members:
+                members = routes.get((m.arbitration_id, m.is_extended_id))
+                if members is None:
+                    members = route(m.arbitration_id, m.is_extended_id)
+                for member in members:
                     if member is src:
                         continue
-                    accept = member.accepts
-                    if accept is None or any(aid & mask == cid and (e is None or e == ext)
-                                             for cid, mask, e in accept):
-                        member.deliver(m)
+                    # OrderedMember.deliver, inlined (one call less per frame and receiver)
+                    on_frame = member.on_frame
+                    if on_frame is not None:
+                        on_frame(m)
+                    else:
+                        member._fifo.append(m)
         finally:
             self._delivering = False
             self._queue.clear()  # a callback raised: what it left is not delivered
@@ -89,6 +121,7 @@ class OrderedMember(can.BusABC):
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
         """Compile ``filters`` for delivery (python-can's rule: a frame passes when any filter
         matches ``id & mask``, and its ``extended`` flag when the filter has one)."""
+        self.medium.forget_routes()
         if not filters:
             self.accepts = None
             return
@@ -98,7 +131,8 @@ class OrderedMember(can.BusABC):
             for f in filters)
 
     def deliver(self, msg: can.Message) -> None:
-        """Take one frame from the medium (the filters already passed)."""
+        """Take one frame from the medium (the filters already passed; the medium's delivery
+        loop does the same inline)."""
         if self.on_frame is not None:
             self.on_frame(msg)
         else:
@@ -130,5 +164,6 @@ class OrderedMember(can.BusABC):
         """Leave the medium (idempotent)."""
         if self in self.medium.members:
             self.medium.members.remove(self)
+            self.medium.forget_routes()
         self._fifo.clear()
         super().shutdown()

@@ -102,6 +102,9 @@ def load_database() -> cantools.database.can.Database:
 
 # A signal of the bit plan: name, start bit, length, signed, raw minimum, raw maximum.
 _PlanSignal = tuple[str, int, int, bool, int, int]
+# What the hot loops read of it (:func:`_fast_plan`): name, start bit, mask = 2^length - 1,
+# sign bit (2^(length - 1) when signed, else 0), raw minimum, raw maximum.
+_FastSignal = tuple[str, int, int, int, int, int]
 
 
 def _bit_plan(msg: Any) -> tuple[_PlanSignal, ...] | None:
@@ -126,6 +129,17 @@ def _bit_plan(msg: Any) -> tuple[_PlanSignal, ...] | None:
     return tuple(plan)
 
 
+def _fast_plan(plan: tuple[_PlanSignal, ...] | None) -> tuple[_FastSignal, ...] | None:
+    """The bit plan with each signal's mask and sign bit computed once, not per frame: the
+    same arithmetic (``v & mask`` is ``v & ((1 << length) - 1)``; ``v & sign`` is nonzero
+    exactly when ``v >> (length - 1)`` is, for ``0 <= v < 2^length``; ``mask + 1`` is
+    ``1 << length``)."""
+    if plan is None:
+        return None
+    return tuple((name, start, (1 << n) - 1, (1 << (n - 1)) if signed else 0, lo, hi)
+                 for name, start, n, signed, lo, hi in plan)
+
+
 class Codec:
     """Encode and decode protocol frames.
 
@@ -139,8 +153,8 @@ class Codec:
         self._plans: dict[str, tuple[_PlanSignal, ...]] = {}
         #: per base ID / per name, what decode / encode read on every frame (cantools'
         #: properties are Python calls): name, length (bytes), CAN FD, bit plan, base ID
-        self._dec: dict[int, tuple[str, int, bool, tuple[_PlanSignal, ...] | None, Any]] = {}
-        self._enc: dict[str, tuple[int, int, bool, tuple[_PlanSignal, ...] | None]] = {}
+        self._dec: dict[int, tuple[str, int, bool, tuple[_FastSignal, ...] | None, Any]] = {}
+        self._enc: dict[str, tuple[int, int, bool, tuple[_FastSignal, ...] | None]] = {}
         for msg in self.db.messages:
             if msg.frame_id & NODE_MASK:
                 raise ProtocolError(f"DBC message {msg.name}: id {msg.frame_id:#x} has node bits")
@@ -149,8 +163,9 @@ class Codec:
             plan = _bit_plan(msg)
             if plan is not None:
                 self._plans[msg.name] = plan
-            self._dec[msg.frame_id] = (msg.name, msg.length, bool(msg.is_fd), plan, msg)
-            self._enc[msg.name] = (int(msg.frame_id), msg.length, bool(msg.is_fd), plan)
+            fast = _fast_plan(plan)
+            self._dec[msg.frame_id] = (msg.name, msg.length, bool(msg.is_fd), fast, msg)
+            self._enc[msg.name] = (int(msg.frame_id), msg.length, bool(msg.is_fd), fast)
 
     def seq_mask(self, name: str) -> int:
         """Bit mask of frame ``name``'s ``seq`` signal (0 when it has none)."""
@@ -183,11 +198,11 @@ class Codec:
         fid = base | node
         if plan is not None and len(signals) == len(plan):
             raw = 0
-            for sname, start, nbits, _, lo, hi in plan:
+            for sname, start, mask, _, lo, hi in plan:
                 v = signals.get(sname)
                 if type(v) is not int or not lo <= v <= hi:
                     break  # cantools gives the exact refusal (or converts a float)
-                raw |= (v & ((1 << nbits) - 1)) << start
+                raw |= (v & mask) << start
             else:
                 return can.Message(arbitration_id=fid, data=raw.to_bytes(length, "little"),
                                    is_extended_id=False, is_fd=fd)
@@ -240,10 +255,10 @@ class Codec:
         if plan is not None:
             raw = int.from_bytes(data, "little")
             out: dict[str, int] = {}
-            for sname, start, nbits, signed, lo, hi in plan:
-                v = (raw >> start) & ((1 << nbits) - 1)
-                if signed and v >> (nbits - 1):
-                    v -= 1 << nbits
+            for sname, start, mask, sign, lo, hi in plan:
+                v = (raw >> start) & mask
+                if v & sign:
+                    v -= mask + 1
                 if not lo <= v <= hi:
                     return BadFrame(BadReason.UNDECODABLE, aid, data,
                                     f"{name}.{sname}={v} out of range")

@@ -1,0 +1,221 @@
+"""Per-step CPU of the in-process lockstep timeline: this tree against a baseline tree.
+
+For each scenario and each repeat, one worker process per tree (``PYTHONPATH`` = that tree,
+the two alternating, the baseline first in even repeats and second in odd ones) builds the
+in-process rig (:class:`hil.rig.inprocess.InProcessRig`), fetches the parameters and runs the
+scenario's whole timeline as ``hil run --inprocess`` does, the report phase left out. Measured:
+``cpu_us_per_step`` = ``time.process_time()`` of the timeline (this one process runs plant,
+nodes, gateway and logger) / simulated steps, µs; ``wall_us_per_step`` the same on the
+monotonic clock; ``rate_cpu`` = simulated s / timeline CPU s. Each worker also gives the
+SHA-256 of the frames it logged (step, ID, data), so the JSON says whether the two trees moved
+the same frames (``same_frames``).
+
+``speedup`` = baseline median / this tree's median (CPU per step). ``--profile`` adds, for this
+tree, a cProfile of one whole timeline per scenario: tottime shares grouped by module and the
+top functions (the profiler's own overhead inflates the small calls; the shares are the
+guide, not the absolute times).
+
+The JSON has the CPU model, the core count, the load average before and after each scenario,
+the UTC date and every sample.
+
+Usage::
+
+    python benchmarks/bench_step.py --baseline DIR [--repeat 3] [--scenarios a,b]
+        [--profile] [--port P] [--out step.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ("os4_motor_step", "os4_recovery_pd", "cmg_ecp750")
+PORT0 = 46360  # default first UDP port (--port): the workers use PORT .. PORT + 2
+
+
+def run_timeline(name: str, port: int, out: Path, profile: bool) -> dict[str, Any]:
+    """The worker: one in-process timeline of ``name`` in this process (see the module doc)."""
+    import cProfile
+    import pstats
+
+    from hil.rig.inprocess import InProcessRig
+    from hil.rig.scenario import load_scenario, resolve_settings
+
+    sc = load_scenario(name)
+    rig = InProcessRig(sc, resolve_settings(sc, cli={"mavlink": f"udpin:127.0.0.1:{port}"}),
+                       out)
+    rig.start(lambda text: None)
+    groups: dict[int, list[Any]] = {}
+    for s in sc.timeline:
+        groups.setdefault(round(s.t * sc.rate_hz), []).append(s)
+    prof = cProfile.Profile() if profile else None
+    try:
+        assert rig.gcs is not None and rig.logger is not None
+        rig.gcs.fetch_params()
+        rig.logger.start_recording()
+        results: dict[str, Any] = {}
+        if prof is not None:
+            prof.enable()
+        w0, c0 = time.monotonic(), time.process_time()
+        for k in sorted(groups):
+            rig.run_until(k)
+            for s in groups[k]:
+                rig.do(s, results)
+        rig.run_until(sc.steps)
+        cpu, wall = time.process_time() - c0, time.monotonic() - w0
+        if prof is not None:
+            prof.disable()
+        frames = list(rig.logger.frames)
+    finally:
+        rig.close()
+    digest = hashlib.sha256()
+    for f in frames:
+        digest.update(f"{f.step} {f.message.arbitration_id:x} {bytes(f.message.data).hex()}\n"
+                      .encode())
+    doc: dict[str, Any] = {
+        "steps": sc.steps, "simulated_s": sc.duration_s, "frames": len(frames),
+        "frames_sha256": digest.hexdigest(),
+        "cpu_us_per_step": round(cpu / sc.steps * 1e6, 1),
+        "wall_us_per_step": round(wall / sc.steps * 1e6, 1),
+        "rate_cpu": round(sc.duration_s / cpu, 2),
+    }
+    if prof is not None:
+        doc["profile"] = _by_module(pstats.Stats(prof))
+    return doc
+
+
+def _by_module(st: Any) -> dict[str, Any]:
+    """tottime shares of a profile by module (this tree's files by path, the rest by package)
+    and the top functions."""
+    by_module: dict[str, float] = defaultdict(float)
+    rows = []
+    total = 0.0
+    for (file, line, func), (_cc, nc, tt, _ct, _callers) in st.stats.items():
+        total += tt
+        rel = file.replace(str(ROOT) + "/", "")
+        if "site-packages" in file:
+            mod = "python: " + Path(file).parent.name + "/" + Path(file).name
+        elif rel.startswith(("/", "~", "<")):
+            mod = "python builtins/stdlib"
+        else:
+            mod = rel
+        by_module[mod] += tt
+        rows.append((tt, f"{rel}:{line}({func})", nc))
+    rows.sort(reverse=True)
+    total = total or 1.0
+    return {
+        "cpu_share_by_module": {k: round(v / total, 3) for k, v in sorted(
+            by_module.items(), key=lambda kv: -kv[1])[:20]},
+        "top_functions": [{"function": f, "tottime_share": round(tt / total, 3), "calls": nc}
+                          for tt, f, nc in rows[:25]],
+    }
+
+
+def worker(tree: Path, name: str, port: int, out: Path, profile: bool) -> dict[str, Any]:
+    """Run :func:`run_timeline` in a fresh process on ``tree``'s code."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "MPLBACKEND": "Agg"}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", name,
+           "--port", str(port), "--worker-out", str(out)]
+    if profile:
+        cmd.append("--profile")
+    proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True,
+                          timeout=900, check=False)
+    if proc.returncode != 0:
+        return {"error": (proc.stderr.strip().splitlines() or ["exit "
+                                                               f"{proc.returncode}"])[-1]}
+    result: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--baseline", type=Path, help="a baseline source tree (with hil/cli.py)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per scenario and tree (>= 1)")
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS),
+                    help=f"comma-separated names (default {','.join(SCENARIOS)})")
+    ap.add_argument("--profile", action="store_true",
+                    help="add a cProfile of this tree per scenario")
+    ap.add_argument("--port", type=int, default=PORT0,
+                    help=f"first of the 3 loopback UDP ports used (default {PORT0})")
+    ap.add_argument("--out", type=Path, help="also write the JSON here")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if not 1024 <= a.port <= 65530:
+        ap.error("--port must be 1024..65530")
+    if a.worker:
+        assert a.worker_out is not None
+        a.worker_out.mkdir(parents=True, exist_ok=True)
+        print(json.dumps(run_timeline(a.worker, a.port, a.worker_out, a.profile)))
+        return 0
+    if a.repeat < 1:
+        ap.error("--repeat must be >= 1")
+    if a.baseline is not None and not (a.baseline / "hil" / "cli.py").is_file():
+        ap.error("--baseline must be a source tree (with hil/cli.py)")
+    from hil.bench.report import cpu_model, emit_json
+
+    trees = {"this": ROOT}
+    if a.baseline is not None:
+        trees = {"baseline": a.baseline.resolve(), "this": ROOT}
+    doc: dict[str, Any] = {
+        "benchmark": "bench_step", "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+        "cpu_model": cpu_model(), "cpus": os.cpu_count(), "python": platform.python_version(),
+        "loadavg_before": os.getloadavg(), "repeat": a.repeat,
+        "trees": {k: str(v) for k, v in trees.items()}, "scenarios": {},
+    }
+    with tempfile.TemporaryDirectory(prefix="stp_bench_") as tmp:
+        for name in a.scenarios.split(","):
+            samples: dict[str, list[dict[str, Any]]] = {label: [] for label in trees}
+            load0 = os.getloadavg()
+            for i in range(a.repeat):
+                order = list(trees) if i % 2 == 0 else list(reversed(trees))
+                for j, label in enumerate(order):
+                    r = worker(trees[label], name, a.port + j, Path(tmp) / f"{name}_{i}_{label}",
+                               False)
+                    print(f"{name} #{i} {label}: {json.dumps(r)}", file=sys.stderr, flush=True)
+                    samples[label].append(r)
+            entry: dict[str, Any] = {"loadavg_before": load0, "loadavg_after": os.getloadavg()}
+            for label, rs in samples.items():
+                ok = [r for r in rs if "error" not in r]
+                entry[label] = {
+                    "runs_ok": len(ok), "runs": len(rs),
+                    "cpu_us_per_step": _median([r["cpu_us_per_step"] for r in ok]),
+                    "wall_us_per_step": _median([r["wall_us_per_step"] for r in ok]),
+                    "rate_cpu": _median([r["rate_cpu"] for r in ok]),
+                    "samples_cpu_us_per_step": [r.get("cpu_us_per_step") for r in rs],
+                    "frames_sha256": sorted({r["frames_sha256"] for r in ok}),
+                    "errors": [r["error"] for r in rs if "error" in r],
+                }
+            if "baseline" in entry:
+                b, t = entry["baseline"], entry["this"]
+                entry["same_frames"] = (len(b["frames_sha256"]) == 1
+                                        and b["frames_sha256"] == t["frames_sha256"])
+                if b["cpu_us_per_step"] and t["cpu_us_per_step"]:
+                    entry["speedup"] = round(b["cpu_us_per_step"] / t["cpu_us_per_step"], 3)
+            if a.profile:
+                prof = worker(ROOT, name, a.port + 2, Path(tmp) / f"{name}_profile", True)
+                entry["profile_this"] = {k: prof.get(k) for k in (
+                    "cpu_us_per_step", "profile", "error") if k in prof}
+            doc["scenarios"][name] = entry
+    doc["loadavg_after"] = os.getloadavg()
+    return emit_json(doc, a.out, indent=1)
+
+
+def _median(xs: list[float]) -> float | None:
+    return round(statistics.median(xs), 1) if xs else None
+
+
+if __name__ == "__main__":
+    sys.exit(main())
