@@ -4,13 +4,18 @@
   :meth:`~hil.bus.ordered.OrderedBus.route_reference` (every member's filters evaluated), for
   every frame ID of the protocol and every node, with the filters the in-process rig installs;
   the table follows members joining, leaving and changing filters.
+* :meth:`hil.rig.inprocess.InProcessRig.run_until` pauses the cyclic garbage collector and
+  gives it back as it found it.
 * The codec's precomputed masks and sign bits (``_fast_plan``) against the bit plan they come
   from, and decode/encode of the boundary payloads against cantools for every DBC message.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import gc
 from collections import defaultdict
+from pathlib import Path
 from typing import Any
 
 import can
@@ -18,6 +23,8 @@ import pytest
 
 from hil.bus.ordered import OrderedBus, OrderedMember
 from hil.protocol.codec import BadFrame, Codec, _bit_plan, _fast_plan, load_database
+from hil.rig.inprocess import InProcessRig
+from hil.rig.scenario import load_scenario, resolve_settings
 
 CODEC = Codec()
 MESSAGES = sorted(load_database().messages, key=lambda m: m.name)
@@ -116,3 +123,25 @@ def test_boundary_payloads_decode_and_encode_like_cantools(msg: Any) -> None:
         assert not isinstance(got, BadFrame) and dict(got.signals) == ref
         back = CODEC.encode(msg.name, 5, **ref)
         assert bytes(back.data) == bytes(msg.encode(ref, scaling=False, strict=True))
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_run_until_restores_the_collector(tmp_path: Path, enabled: bool) -> None:
+    # the in-process step loop pauses the cyclic collector; whatever it found, it leaves
+    sc = dataclasses.replace(load_scenario("os4_motor_step"), duration_s=0.3)
+    port = 46390 if enabled else 46391
+    rig = InProcessRig(sc, resolve_settings(sc, cli={"mavlink": f"udpin:127.0.0.1:{port}"}),
+                       tmp_path)
+    was = gc.isenabled()
+    try:
+        rig.start(lambda text: None)
+        assert rig.plant is not None
+        if not enabled:
+            gc.disable()
+        rig.run_until(120)
+        assert gc.isenabled() is enabled
+        assert rig.plant.step == 120
+    finally:
+        if was:
+            gc.enable()
+        rig.close()

@@ -29,6 +29,7 @@ Lockstep only; the timeline's ``kill`` and ``expect_fault`` need processes and a
 
 from __future__ import annotations
 
+import gc
 import json
 import time
 from collections.abc import Callable
@@ -65,6 +66,10 @@ __all__ = ["InProcessRig", "can_log_by_node", "check_inprocess", "compare_runs",
 #: Plant steps between two passes of the gateway over its CAN frames (bounds what waits for
 #: it; the order it sees them in is the bus order whatever the batch).
 GATEWAY_BATCH_STEPS = 50
+#: Plant steps between two collections of the youngest generation while the cyclic garbage
+#: collector is paused in :meth:`InProcessRig.run_until` (bounds what a reference cycle made
+#: by a firmware or a plant could hold meanwhile: about 5 s simulated at 1 kHz).
+GC_EVERY_STEPS = 5000
 
 
 def check_inprocess(sc: Scenario, settings: RunSettings) -> None:
@@ -190,7 +195,15 @@ class InProcessRig:
         self.mav.poll()
 
     def run_until(self, step: int) -> None:
-        """Send ``SIM_CONTROL(run until step)`` and step the plant there."""
+        """Send ``SIM_CONTROL(run until step)`` and step the plant there.
+
+        The cyclic garbage collector is paused while the plant steps (and restored after, as
+        it was): the steps make no reference cycles to speak of (a whole OS4 timeline left 33
+        objects to it), but every automatic pass walked the objects the run keeps, the
+        logger's frames first, whose number grows with the run — 5 % of an OS4 step on the
+        2-vCPU EPYC, 2026-12-17 (``benchmarks/bench_step.py``). The youngest generation is
+        still collected every :data:`GC_EVERY_STEPS` steps.
+        """
         assert self.ctl is not None and self.plant is not None and self.can is not None
         self.ctl.send(self.codec.encode("SIM_CONTROL", 0, command=SimCommand.RUN_UNTIL,
                                         step=step))
@@ -198,12 +211,20 @@ class InProcessRig:
         plant.take_commands()
         drain = self.can.drain
         n = 0
-        while plant.step < plant.run_until:
-            plant.step_lockstep()
-            n += 1
-            if n % GATEWAY_BATCH_STEPS == 0:
-                while drain(4096):
-                    pass
+        collecting = gc.isenabled()
+        gc.disable()
+        try:
+            while plant.step < plant.run_until:
+                plant.step_lockstep()
+                n += 1
+                if n % GATEWAY_BATCH_STEPS == 0:
+                    while drain(4096):
+                        pass
+                if n % GC_EVERY_STEPS == 0:
+                    gc.collect(0)
+        finally:
+            if collecting:
+                gc.enable()
 
     def do(self, step: Step, results: dict[str, Any]) -> None:
         """One timeline action as the ground station."""
