@@ -10,7 +10,9 @@ monotonic clock; ``rate_cpu`` = simulated s / timeline CPU s. Each worker also g
 SHA-256 of the frames it logged (step, ID, data), so the JSON says whether the two trees moved
 the same frames (``same_frames``).
 
-``speedup`` = baseline median / this tree's median (CPU per step). ``--profile`` adds, for this
+``speedup`` = baseline median / this tree's median (CPU per step); ``speedup_of_min`` the same
+of the fastest runs (on a shared machine the other jobs only ever add CPU time: caches, the
+sibling hyper-thread). ``--profile`` adds, for this
 tree, a cProfile of one whole timeline per scenario: tottime shares grouped by module and the
 top functions (the profiler's own overhead inflates the small calls; the shares are the
 guide, not the absolute times).
@@ -192,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
                 entry[label] = {
                     "runs_ok": len(ok), "runs": len(rs),
                     "cpu_us_per_step": _median([r["cpu_us_per_step"] for r in ok]),
+                    "cpu_us_per_step_min": min((r["cpu_us_per_step"] for r in ok), default=None),
                     "wall_us_per_step": _median([r["wall_us_per_step"] for r in ok]),
                     "rate_cpu": _median([r["rate_cpu"] for r in ok]),
                     "samples_cpu_us_per_step": [r.get("cpu_us_per_step") for r in rs],
@@ -204,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
                                         and b["frames_sha256"] == t["frames_sha256"])
                 if b["cpu_us_per_step"] and t["cpu_us_per_step"]:
                     entry["speedup"] = round(b["cpu_us_per_step"] / t["cpu_us_per_step"], 3)
+                    entry["speedup_of_min"] = round(
+                        b["cpu_us_per_step_min"] / t["cpu_us_per_step_min"], 3)
             if a.profile:
                 prof = worker(ROOT, name, a.port + 2, Path(tmp) / f"{name}_profile", True)
                 entry["profile_this"] = {k: prof.get(k) for k in (
