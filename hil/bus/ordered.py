@@ -49,11 +49,13 @@ class OrderedBus:
         """
         m = OrderedMember(self, on_frame, starve)
         self.members.append(m)
-        self._routes.clear()
+        self.forget_routes()
         return m
 
     def forget_routes(self) -> None:
-        """Drop the routing table (a member joined, left or changed its filters)."""
+        """Drop the routing table (a member joined, left or changed its filters). Cleared in
+        place, not replaced: a delivery loop running holds the table; a member that leaves
+        during a delivery still gets the frame being delivered, as when it was sent."""
         self._routes.clear()
 
     def route_reference(self, aid: int, extended: bool) -> tuple[OrderedMember, ...]:

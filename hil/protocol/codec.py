@@ -152,7 +152,8 @@ class Codec:
         self._by_name: dict[str, Any] = {}
         self._plans: dict[str, tuple[_PlanSignal, ...]] = {}
         #: per base ID / per name, what decode / encode read on every frame (cantools'
-        #: properties are Python calls): name, length (bytes), CAN FD, bit plan, base ID
+        #: properties are Python calls): name, length (bytes), CAN FD, bit plan (masks and
+        #: sign bits computed: :func:`_fast_plan`), and for decode the cantools message
         self._dec: dict[int, tuple[str, int, bool, tuple[_FastSignal, ...] | None, Any]] = {}
         self._enc: dict[str, tuple[int, int, bool, tuple[_FastSignal, ...] | None]] = {}
         for msg in self.db.messages:
