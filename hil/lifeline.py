@@ -98,10 +98,17 @@ class ParentWatch:
         return self._lost
 
 
-def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:
-    """End a child we started: SIGTERM, wait ``timeout_s``, then SIGKILL; its exit code."""
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0, *,
+                 signalled: bool = False) -> int:
+    """End a child we started: SIGTERM, wait ``timeout_s``, then SIGKILL; its exit code.
+
+    :param signalled: the caller already sent the SIGTERM: only wait (a second SIGTERM that
+        arrives while the child's interpreter is exiting, its Python handlers already reset
+        to the default, kills it with -15 instead of the clean exit it was making).
+    """
     if proc.poll() is None:
-        proc.terminate()
+        if not signalled:
+            proc.terminate()
         try:
             proc.wait(timeout_s)
         except subprocess.TimeoutExpired:

@@ -81,11 +81,12 @@ class ManagedProcess:
         if self.alive() and self.proc is not None:
             self.proc.send_signal(sig)
 
-    def stop(self, timeout_s: float = 5.0) -> int | None:
-        """SIGTERM, wait ``timeout_s``, then SIGKILL. Idempotent; returns the exit code."""
+    def stop(self, timeout_s: float = 5.0, *, signalled: bool = False) -> int | None:
+        """SIGTERM (unless ``signalled``: sent already), wait ``timeout_s``, then SIGKILL.
+        Idempotent; returns the exit code."""
         if self.proc is None:
             return None
-        return stop_process(self.proc, timeout_s)
+        return stop_process(self.proc, timeout_s, signalled=signalled)
 
 
 class ProcessGroup:
@@ -128,10 +129,12 @@ class ProcessGroup:
         order = sorted(reversed(self.procs), key=lambda p: not p.role.startswith(first))
         if only_first:
             order = [p for p in order if first and p.role.startswith(first)]
+        told = set()
         for p in order:  # the ``first`` group is told at once, so none outlives its peers
-            if p.role.startswith(first) and first:
+            if p.role.startswith(first) and first and p.alive():
                 p.kill(signal.SIGTERM)
-        return {p.role: p.stop(timeout_s) for p in order}
+                told.add(p.role)
+        return {p.role: p.stop(timeout_s, signalled=p.role in told) for p in order}
 
     def wait_output(self, role: str, text: str, timeout_s: float | None = None) -> None:
         """Wait until ``role``'s log contains ``text`` (default wait :func:`start_timeout_s`).
