@@ -9,10 +9,12 @@ leaves nothing behind; a rig that fails to start removes the run directory it cr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.metadata
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -535,7 +537,7 @@ def _unavailable(exc: Exception) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``hil`` console script."""
+    """The ``hil`` command: parse ``argv`` (default ``sys.argv[1:]``), run it, its exit code."""
     args = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(skip_providers=bool(args) and args[0] in CORE_COMMANDS)
     a = parser.parse_args(args)
@@ -554,5 +556,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+#: commands whose process ends at once when :func:`main` returns (streams flushed, logging shut
+#: down): the interpreter's teardown of ``hil run``'s modules took ~0.3 s of the command's wall
+#: and ~0.1-0.2 s of each rig process's stop (2-vCPU AMD EPYC, 2026-12-17), with nothing left
+#: to do: every file, bus, child process and thread of these commands is closed (``finally``)
+#: before their ``main`` returns
+FAST_EXIT = frozenset({"run", "mcu", "plant", "gateway"})
+
+
+def console_main() -> None:
+    """The ``hil`` console script and ``python -m hil.cli``: :func:`main`'s exit code."""
+    code = main()
+    if sys.argv[1:2] and sys.argv[1] in FAST_EXIT:
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):
+                stream.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()
