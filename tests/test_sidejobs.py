@@ -38,6 +38,10 @@ def test_a_job_in_the_child_writes_what_the_inline_call_writes(jobs: SideJobs,
     sc = load_scenario("os4_recovery_pd")
     assert jobs.pid is not None
     jobs.call(write_rig_dbc, sc, tmp_path / "child.dbc")
+    probe = jobs.submit(os.getpid)
+    assert probe.result() == jobs.pid
+    # it only fills the CPU gaps the rig leaves (the timelines were 15-30 % slower otherwise)
+    assert os.sched_getscheduler(jobs.pid) == os.SCHED_IDLE
     jobs.finish()
     assert jobs.ran_here == 0  # the child did it
     write_rig_dbc(sc, tmp_path / "here.dbc")
@@ -88,6 +92,23 @@ def test_jobs_the_child_did_not_do_run_here(jobs: SideJobs, tmp_path: Path) -> N
     jobs.finish()
     assert jobs.ran_here == 1
     assert (tmp_path / "rig.dbc").read_text().startswith("VERSION")
+
+
+def test_a_child_that_does_not_answer_in_time_is_ended_and_the_jobs_run_here(
+        tmp_path: Path) -> None:
+    """A starved or stuck child (idle priority on a loaded machine) costs time, never a run."""
+    j = SideJobs.start(timeout_s=0.5)
+    try:
+        slow = j.submit(time.sleep, 2.0)  # the child sleeps past the timeout
+        sc = load_scenario("os4_motor_step")
+        j.call(write_rig_dbc, sc, tmp_path / "rig.dbc")
+        assert slow.result() is None
+        assert j.gave_up and j._proc is not None and j._proc.poll() is not None
+        j.finish()
+        assert j.ran_here == 2  # both jobs, here
+        assert (tmp_path / "rig.dbc").read_text().startswith("VERSION")
+    finally:
+        j.close()
 
 
 def test_a_function_the_child_cannot_name_runs_here(jobs: SideJobs, tmp_path: Path) -> None:

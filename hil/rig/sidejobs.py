@@ -13,7 +13,7 @@ A job is a module-level function and its arguments (pickled over the child's std
 is this package, started by this process, so nothing untrusted is unpickled). The function is
 the same one :class:`hil.analysis.InlineJobs` calls directly, so a file is the same byte for
 byte whichever process wrote it. Nothing is lost: a job the child did not confirm (it could
-not start, died, or the function cannot be named) is run here at :meth:`SideJobs.finish`; a
+not start, died, did not answer in time, or the function cannot be named) is run here; a
 job that raised in the child raises :class:`~hil.errors.ProcessError` there, with the child's
 error line.
 
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import os
 import pickle
 import queue
 import struct
@@ -45,6 +46,8 @@ from hil.lifeline import child_env, pdeathsig_preexec
 __all__ = ["SideJobs", "SideResult", "function_ref", "main"]
 
 _LEN = struct.Struct(">I")
+#: the child's niceness increment (see :func:`main`)
+NICE = 10
 #: modules the child imports before its first job (what the figure and DBC writers load)
 PRELOAD = ("matplotlib", "matplotlib.figure", "matplotlib.backends.backend_agg",
            "hil.rig.figures", "hil.protocol.rigdbc")
@@ -99,7 +102,8 @@ class SideJobs:
     back) for each job, then :meth:`finish` (waits for every job, runs here what the child did
     not do); :meth:`close` (idempotent, also the context exit) ends the child if it still runs.
 
-    :param timeout_s: longest wait for the child's answer to one job, s.
+    :param timeout_s: longest wait for the child's answer to one job, s; then the child is
+        ended and the jobs it did not answer run here.
     """
 
     def __init__(self, proc: subprocess.Popen[bytes] | None, *, timeout_s: float = 120.0) -> None:
@@ -111,6 +115,7 @@ class SideJobs:
         self._gone = proc is None  # the child's output ended (set by the reader thread)
         self._cond = threading.Condition()
         self.ran_here = 0  #: jobs run in this process (no child, or it did not confirm them)
+        self.gave_up = False  #: True once a job went unanswered for ``timeout_s``
         # a job's arguments (time series) exceed the pipe's buffer: a thread writes them, so
         # call() returns while the child still works on the previous job; another reads the
         # answers as they come
@@ -205,8 +210,15 @@ class SideJobs:
         """The answer to ``job``; run here if the child went without answering it."""
         p = self._jobs[job]
         with self._cond:
-            if not self._cond.wait_for(lambda: p.answered or self._gone, self._timeout_s):
-                raise ProcessError(f"side jobs: no answer within {self._timeout_s:g} s")
+            answered = self._cond.wait_for(lambda: p.answered or self._gone, self._timeout_s)
+        if not answered:  # a child starved (idle priority on a loaded machine) or stuck:
+            self.gave_up = True  # end it; this job and those after it run here
+            proc = self._proc
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+            with self._cond:
+                self._cond.wait_for(lambda: self._gone, self._timeout_s)
+                self._gone = True
         if not p.answered:
             p.answered, p.ok = True, True
             self.ran_here += 1
@@ -219,8 +231,7 @@ class SideJobs:
     def finish(self) -> None:
         """Wait for the child's answers and run here the jobs it did not confirm.
 
-        :raises ProcessError: a :meth:`call` job raised in the child (its type and message),
-            or the child gave no answer within ``timeout_s``.
+        :raises ProcessError: a :meth:`call` job raised in the child (its type and message).
         """
         if self._closed:
             return
@@ -280,7 +291,15 @@ def _read_exact(f: IO[bytes], n: int) -> bytes | None:
 def main() -> int:
     """The child: wait for the first job, preload (the rig has started by then, so the import
     does not compete with the rig's own processes starting), then run each job read from stdin
-    until end of input."""
+    until end of input. As an idle-priority process (``SCHED_IDLE``; else nice +NICE): in a
+    multi-process lockstep run the rig's processes keep both CPUs busy during the timeline,
+    and this work must only fill the gaps (at normal priority it slowed the CMG and OS4
+    timelines by 15-30 %); after the timeline it has a CPU of its own."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        with contextlib.suppress(OSError):
+            os.nice(NICE)
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # a job's prints must not mix with the answers
     preloaded = False
