@@ -156,6 +156,9 @@ def test_flood_is_bounded_and_the_daemon_keeps_serving(rig: GatewayRig, sock: so
     enc = encoder(system=77)
     hb = pack(enc, enc.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0))
     junk = bytes(range(256))
+    # a bound the flood surely exceeds within one pass: at the default 256 a gateway that kept
+    # pace with the sender (all 20 003 datagrams read, none deferred) failed this test once
+    rig.gw.mav.router.max_per_poll = 16
     t0 = time.monotonic()
     for i in range(20_000):
         sock.sendto(hb if i % 2 else junk, ("127.0.0.1", rig.port))
