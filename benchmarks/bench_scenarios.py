@@ -58,7 +58,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from hil.bench.report import cpu_model, emit_json
+from hil.bench.report import cpu_model, emit_json, source_trees
 
 ROOT = Path(__file__).resolve().parent.parent
 PORT0 = 46680  # default first UDP port (--port): the runs use PORT .. PORT + 5
@@ -333,15 +333,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--channel-prefix", default="inp_b",
                     help="start of the hilmesh channel names (default inp_b)")
     a = ap.parse_args(argv)
-    if a.repeat < 1:
-        ap.error("--repeat must be >= 1")
     if not 1024 <= a.port <= 65530:
         ap.error("--port must be 1024..65530")
-    if a.baseline is not None and not (a.baseline / "hil" / "cli.py").is_file():
-        ap.error("--baseline must be a source tree (with hil/cli.py)")
-    trees = {"this": ROOT}
-    if a.baseline is not None:
-        trees = {"baseline": a.baseline.resolve(), "this": ROOT}
+    trees = source_trees(ap, ROOT, repeat=a.repeat, baseline=a.baseline)
     from hil.rig.inprocess import compare_runs
     from hil.rig.scenario import builtin_scenarios, load_scenario
 

@@ -22,6 +22,7 @@ import argparse
 import json
 import os
 import platform
+import select
 import signal
 import subprocess
 import sys
@@ -33,7 +34,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hil.bench.report import cpu_model, emit_json  # noqa: E402
+from hil.bench.report import cpu_model, emit_json, source_trees  # noqa: E402
 
 #: firmware -> (node id, --options JSON or None): what a lone process needs to build
 FIRMWARE_ARGS: dict[str, tuple[int, str | None]] = {
@@ -51,9 +52,11 @@ def time_to_ready(tree: Path, args: list[str], timeout_s: float = 60.0) -> float
                             stdin=subprocess.DEVNULL)
     try:
         assert proc.stdout is not None
-        line = proc.stdout.readline()
+        # a child that hangs silently must not hang the benchmark: wait at most timeout_s
+        ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+        line = proc.stdout.readline() if ready else b""
         took = time.monotonic() - t0
-        return took if line and time.monotonic() - t0 < timeout_s else None
+        return took if line else None
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -87,15 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--channel-prefix", default="bst",
                     help="start of the hilmesh channel names (default bst)")
     a = ap.parse_args(argv)
-    if a.repeat < 1:
-        ap.error("--repeat must be >= 1")
-    if a.baseline is not None and not (a.baseline / "hil" / "cli.py").is_file():
-        ap.error("--baseline must be a source tree (with hil/cli.py)")
+    trees = source_trees(ap, ROOT, repeat=a.repeat, baseline=a.baseline)
     from firmware_sim.runner import known_firmwares
     from hil.plants.base import known_plants
 
-    trees = {"this": ROOT} if a.baseline is None else {"baseline": a.baseline.resolve(),
-                                                        "this": ROOT}
     kinds: dict[str, list[str]] = {}
     for fw in sorted(known_firmwares()):
         node, opts = FIRMWARE_ARGS.get(fw, (1, None))

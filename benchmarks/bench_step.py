@@ -162,15 +162,9 @@ def main(argv: list[str] | None = None) -> int:
         a.worker_out.mkdir(parents=True, exist_ok=True)
         print(json.dumps(run_timeline(a.worker, a.port, a.worker_out, a.profile)))
         return 0
-    if a.repeat < 1:
-        ap.error("--repeat must be >= 1")
-    if a.baseline is not None and not (a.baseline / "hil" / "cli.py").is_file():
-        ap.error("--baseline must be a source tree (with hil/cli.py)")
-    from hil.bench.report import cpu_model, emit_json
+    from hil.bench.report import cpu_model, emit_json, source_trees
 
-    trees = {"this": ROOT}
-    if a.baseline is not None:
-        trees = {"baseline": a.baseline.resolve(), "this": ROOT}
+    trees = source_trees(ap, ROOT, repeat=a.repeat, baseline=a.baseline)
     doc: dict[str, Any] = {
         "benchmark": "bench_step", "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
         "cpu_model": cpu_model(), "cpus": os.cpu_count(), "python": platform.python_version(),

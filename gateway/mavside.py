@@ -309,7 +309,8 @@ class MavlinkService(ParamService, CommandService, TelemetryService):
             self.statustext(3, f"CAN timeout: {exc}")
 
     def _periodic(self, now: float) -> None:
-        if (not self.ready or not self._probed) and now >= self._next_probe:
+        ready = self.ready  # a count over the nodes: once per pass
+        if (not ready or not self._probed) and now >= self._next_probe:
             # nodes started with the gateway may miss the first probe: ask again soon, then
             # at most every PROBE_MAX_S
             self._next_probe = now + self._probe_gap_s
@@ -318,8 +319,9 @@ class MavlinkService(ParamService, CommandService, TelemetryService):
             self.can.probe()
         if self.node_timeout_s is not None:
             self.can.expire_nodes(now, self.node_timeout_s)
-        if self.ready != self._ready_sent:  # BOOT -> STANDBY (or back) goes out at once, not up
-            self._ready_sent = not self._ready_sent  # to a heartbeat period later
+            ready = self.ready  # an expired node counts no more
+        if ready != self._ready_sent:  # BOOT -> STANDBY (or back) goes out at once, not up to
+            self._ready_sent = ready  # a heartbeat period later
             self._beat_now(now)
         for s in list(self.streams.values()):
             if now >= s.next_due and math.isfinite(s.interval_s):

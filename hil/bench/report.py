@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -13,7 +14,7 @@ from typing import Any, TextIO
 
 from hil.bench.stats import histogram, summarize
 
-__all__ = ["BenchResult", "Progress", "cpu_model", "emit_json", "write_result"]
+__all__ = ["BenchResult", "Progress", "cpu_model", "emit_json", "source_trees", "write_result"]
 
 
 @dataclass
@@ -157,3 +158,17 @@ def emit_json(doc: Mapping[str, Any], out: Path | None = None, *, indent: int = 
     if out:
         out.write_text(text + "\n")
     return 0
+
+
+def source_trees(ap: argparse.ArgumentParser, root: Path, *, repeat: int,
+                 baseline: Path | None) -> dict[str, Path]:
+    """The trees a before/after benchmark runs, ``{"baseline": ..., "this": root}`` (only
+    ``"this"`` without a baseline), after the checks its arguments share: ``--repeat`` ≥ 1 and
+    ``--baseline`` a source tree. A bad value is ``ap.error`` (one line, exit 2)."""
+    if repeat < 1:
+        ap.error("--repeat must be >= 1")
+    if baseline is None:
+        return {"this": root}
+    if not (baseline / "hil" / "cli.py").is_file():
+        ap.error("--baseline must be a source tree (with hil/cli.py)")
+    return {"baseline": baseline.resolve(), "this": root}
