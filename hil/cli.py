@@ -164,7 +164,8 @@ def _cmd_run(a: argparse.Namespace) -> int:
         check_inprocess(sc, settings)
     from hil.rig.sidejobs import SideJobs
 
-    # the figures' and rig.dbc's process starts now: it imports matplotlib while the rig starts
+    # the second process (rig.dbc, scenario-only references, figures) starts now; it imports
+    # matplotlib with its first job, once the rig is up
     with SideJobs.start() as jobs:
         _check_rig(sc, settings, a.out, gcs=True)
         from hil.rig.orchestrator import default_out_dir, run_scenario
