@@ -57,8 +57,9 @@ if TYPE_CHECKING:
     )
     from .cexport import CSource, export_c, export_program_c, write_c
     from .discretization import as_tf, discretize, parse_tf
+    from .intprogram import IntProgram
     from .pid import FixedPID, FloatPIDTwin
-    from .program import IntProgram, OverflowRefusal, UnstableRefusal
+    from .program import OverflowRefusal, UnstableRefusal
     from .program_io import program_from_dict, program_to_dict
     from .qformat import QFormat
     from .realizations import LinearRealization, df1, df2t, sos
@@ -103,8 +104,8 @@ _LAZY: dict[str, tuple[str, ...]] = {
         "FixedPID",
         "FloatPIDTwin",
     ),
+    "intprogram": ("IntProgram",),
     "program": (
-        "IntProgram",
         "OverflowRefusal",
         "UnstableRefusal",
     ),

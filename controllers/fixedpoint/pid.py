@@ -27,14 +27,15 @@ the data / accumulator word; ``>>`` floors):
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from hil.errors import ParameterError
 
-from .qformat import IntArray
+if TYPE_CHECKING:
+    from .qformat import IntArray
 
 __all__ = ["FixedPID", "FloatPIDTwin"]
 

@@ -16,6 +16,10 @@ bits means ``r * 2**-frac``; a term's real weight is ``coef * 2**(frac_src - acc
 :class:`FloatGraph` is the same graph with real weights (the design); :func:`quantize_graph`
 chooses node formats from L1 bounds (or simulated ranges) and turns it into an
 :class:`IntProgram`.
+
+This module is the design side and imports numpy. The integer program itself and its executor
+(:class:`IntProgram`, :class:`ProgramRunner`) live in :mod:`.intprogram`, which does not, so a
+firmware node imports that; they are re-exported here.
 """
 
 from __future__ import annotations
@@ -29,18 +33,12 @@ import numpy.typing as npt
 
 from hil.errors import ParameterError, RealizationError
 
-from .qformat import (
-    IntArray,
-    Overflow,
-    QFormat,
-    Rounding,
-    overflow_array,
-    overflow_int,
-    shift_round_array,
-    shift_round_int,
-)
+from .intprogram import IntProgram, IntStatement, IntTerm, ProgramRunner
+from .linear import FloatArray, LinearModel, register_rows
+from .qformat import Overflow, QFormat, Rounding
 
 __all__ = [
+    "FloatArray",
     "FloatGraph",
     "IntProgram",
     "IntStatement",
@@ -52,7 +50,6 @@ __all__ = [
     "quantize_graph",
 ]
 
-FloatArray = npt.NDArray[np.float64]
 _INT64_SAFE = 1 << 62
 
 
@@ -78,50 +75,6 @@ class FloatStatement:
 
     target: int
     terms: tuple[tuple[int, float, str], ...]
-
-
-@dataclass(frozen=True)
-class LinearModel:
-    """x[k+1] = A x[k] + B u[k]; y[k] = C x[k] + D u[k] (real-valued)."""
-
-    A: FloatArray
-    B: FloatArray
-    C: FloatArray
-    D: FloatArray
-
-    @property
-    def poles(self) -> npt.NDArray[np.complex128]:
-        """Eigenvalues of A."""
-        if self.A.size == 0:
-            return np.zeros(0, dtype=np.complex128)
-        return np.asarray(np.linalg.eigvals(self.A), dtype=np.complex128)
-
-    @property
-    def spectral_radius(self) -> float:
-        """max |pole| (0 for a static gain)."""
-        p = self.poles
-        return float(np.max(np.abs(p))) if p.size else 0.0
-
-
-def _rows(
-    n_in: int,
-    n_st: int,
-    n_reg: int,
-    statements: Sequence[tuple[int, Sequence[tuple[int, float]]]],
-) -> FloatArray:
-    """Each register as a linear function of [states; inputs] (one row per register)."""
-    rows = np.zeros((n_reg, n_st + n_in))
-    for i in range(n_in):
-        rows[i, n_st + i] = 1.0
-    for k in range(n_st):
-        rows[n_in + k, k] = 1.0
-    for target, terms in statements:
-        r = np.zeros(n_st + n_in)
-        for src, w in terms:
-            r += w * rows[src]
-        rows[target] = r
-    return rows
-
 
 @dataclass
 class FloatGraph:
@@ -149,7 +102,7 @@ class FloatGraph:
 
     def row_matrix(self) -> FloatArray:
         """Every register as a row over [states; inputs]."""
-        return _rows(
+        return register_rows(
             self.n_in,
             self.n_states,
             len(self.registers),
@@ -204,152 +157,6 @@ class FloatGraph:
             regs[k] = rows @ v
             x = m.A @ x + m.B @ uu[k]
         return regs[:, self.outputs], regs
-
-
-@dataclass(frozen=True)
-class IntTerm:
-    """``(coef * reg[src]) >> rshift``; ``name`` labels the coefficient."""
-
-    src: int
-    coef: int
-    rshift: int
-    name: str
-
-
-@dataclass(frozen=True)
-class IntStatement:
-    """One multiply-accumulate statement of an :class:`IntProgram`."""
-
-    target: int
-    terms: tuple[IntTerm, ...]
-    acc_frac: int
-    acc_word: int
-
-    @property
-    def acc_min(self) -> int:
-        """Lowest accumulator value."""
-        return -(1 << (self.acc_word - 1))
-
-    @property
-    def acc_max(self) -> int:
-        """Highest accumulator value."""
-        return (1 << (self.acc_word - 1)) - 1
-
-
-@dataclass(frozen=True)
-class IntProgram:
-    """An integer realization: registers with Q formats, statements, state copies."""
-
-    names: tuple[str, ...]
-    kinds: tuple[str, ...]
-    formats: tuple[QFormat, ...]
-    statements: tuple[IntStatement, ...]
-    state_next: tuple[int, ...]
-    outputs: tuple[int, ...]
-    rounding: Rounding
-    overflow: Overflow
-
-    @property
-    def n_in(self) -> int:
-        """Number of inputs."""
-        return self.kinds.count("input")
-
-    @property
-    def n_states(self) -> int:
-        """Number of states."""
-        return self.kinds.count("state")
-
-    def weight(self, st: IntStatement, t: IntTerm) -> float:
-        """Real weight of a quantized term."""
-        return math.ldexp(float(t.coef), self.formats[t.src].frac - st.acc_frac - t.rshift)
-
-    def model(self) -> LinearModel:
-        """Linear model of the quantized coefficients (rounding ignored)."""
-        n_in, ns = self.n_in, self.n_states
-        rows = _rows(
-            n_in,
-            ns,
-            len(self.names),
-            [(s.target, [(t.src, self.weight(s, t)) for t in s.terms]) for s in self.statements],
-        )
-        nxt = rows[list(self.state_next)] if self.state_next else np.zeros((0, rows.shape[1]))
-        out = rows[list(self.outputs)]
-        return LinearModel(nxt[:, :ns], nxt[:, ns:], out[:, :ns], out[:, ns:])
-
-    def compiled(
-        self,
-    ) -> tuple[tuple[int, tuple[tuple[int, int, int], ...], int, int, int, int, int], ...]:
-        """Statements as plain tuples for the scalar executor."""
-        out = []
-        for s in self.statements:
-            f = self.formats[s.target]
-            out.append(
-                (
-                    s.target,
-                    tuple((t.src, t.coef, t.rshift) for t in s.terms),
-                    s.acc_min,
-                    s.acc_max,
-                    s.acc_frac - f.frac,
-                    f.min_raw,
-                    f.max_raw,
-                )
-            )
-        return tuple(out)
-
-    def step_regs(
-        self,
-        regs: list[int],
-        code: tuple[tuple[int, tuple[tuple[int, int, int], ...], int, int, int, int, int], ...],
-    ) -> None:
-        """Run one sample in place on ``regs`` (inputs already written)."""
-        rnd, ovf = self.rounding, self.overflow
-        for target, terms, alo, ahi, rs, lo, hi in code:
-            acc = 0
-            for src, c, sh in terms:
-                acc += (c * regs[src]) >> sh if sh else c * regs[src]
-            if acc < alo or acc > ahi:
-                acc = overflow_int(acc, alo, ahi, ovf)
-            v = shift_round_int(acc, rs, rnd) if rs else acc
-            if v < lo or v > hi:
-                v = overflow_int(v, lo, hi, ovf)
-            regs[target] = v
-        n_in = self.n_in
-        new = [regs[i] for i in self.state_next]
-        regs[n_in : n_in + len(new)] = new
-
-    def simulate_regs(
-        self, u: IntArray, *, record: bool = False
-    ) -> tuple[IntArray, list[IntArray]]:
-        """Vectorized run from zero state: ``u`` is (..., n, n_in) int64; returns outputs
-        (..., n, n_out) and, if ``record``, the per-sample registers (..., n_reg)."""
-        u = np.asarray(u, dtype=np.int64)
-        batch = u.shape[:-2]
-        n = u.shape[-2]
-        n_in = self.n_in
-        regs: list[IntArray] = [np.zeros(batch, dtype=np.int64) for _ in self.names]
-        outs = np.zeros((*batch, n, len(self.outputs)), dtype=np.int64)
-        rnd, ovf = self.rounding, self.overflow
-        code = self.compiled()
-        hist: list[IntArray] = []
-        for k in range(n):
-            for i in range(n_in):
-                regs[i] = u[..., k, i]
-            for target, terms, alo, ahi, rs, lo, hi in code:
-                acc = np.zeros(batch, dtype=np.int64)
-                for src, c, sh in terms:
-                    p = regs[src] * np.int64(c)
-                    acc = acc + (p >> np.int64(sh) if sh else p)
-                acc = overflow_array(acc, alo, ahi, ovf)
-                v = shift_round_array(acc, rs, rnd) if rs else acc
-                regs[target] = overflow_array(v, lo, hi, ovf)
-            for j, o in enumerate(self.outputs):
-                outs[..., k, j] = regs[o]
-            new = [regs[i] for i in self.state_next]
-            regs[n_in : n_in + len(new)] = new
-            if record:
-                hist.append(np.stack(regs, axis=-1))
-        return outs, hist
-
 
 def _check_int64(prog_formats: Sequence[QFormat], st: IntStatement, names: Sequence[str]) -> None:
     bound = 0
@@ -510,39 +317,3 @@ def check_finite(values: npt.ArrayLike, what: str) -> FloatArray:
     if not np.all(np.isfinite(a)):
         raise ParameterError(f"{what} must be finite (NaN/inf found)")
     return a
-
-
-class ProgramRunner:
-    """Executes a frozen :class:`IntProgram` tick by tick: what a firmware node runs.
-
-    Bit-identical to :meth:`LinearRealization.step_vec` of the realization the program came
-    from (the same statements, the same executor), with nothing of the design toolchain
-    imported: a node built from a cached program starts without python-control or scipy.
-    Satisfies :class:`controllers.fixedpoint.protocols.MimoController`.
-    """
-
-    __slots__ = ("_code", "_n_in", "_out", "_regs", "kind", "program")
-
-    def __init__(self, program: IntProgram, kind: str = "program") -> None:
-        self.program = program
-        self.kind = kind
-        self._code = program.compiled()
-        self._regs = [0] * len(program.names)
-        self._n_in = program.n_in
-        self._out = program.outputs
-
-    def reset(self) -> None:
-        """Zero every register (inputs, states, nodes)."""
-        self._regs = [0] * len(self.program.names)
-
-    def step_vec(self, u: Sequence[int]) -> list[int]:
-        """One sample: raw inputs in (their Q formats), raw outputs out."""
-        regs = self._regs
-        regs[: self._n_in] = list(u)
-        self.program.step_regs(regs, self._code)
-        return [regs[o] for o in self._out]
-
-    def step(self, x: int) -> int:
-        """One sample of a single-input single-output program."""
-        return self.step_vec([x])[0]
-

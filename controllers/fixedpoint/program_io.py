@@ -1,14 +1,15 @@
 """Integer programs as plain data: an exact, JSON-ready description and its validated inverse.
 
-Golden files of generated C are produced from this frozen form (issue 20), and the CMG design
-cache carries its controller in it.
+Golden files of generated C are produced from this frozen form (issue 20), and the CMG and UGV
+design caches carry their controllers in it. No numpy: a node rebuilds its program from the
+cache with this module and :mod:`.intprogram` alone.
 """
 
 from __future__ import annotations
 
 from hil.errors import ParameterError
 
-from .program import IntProgram, IntStatement, IntTerm
+from .intprogram import IntProgram, IntStatement, IntTerm
 from .qformat import QFormat, check_overflow_mode, check_rounding_mode
 
 __all__ = ["program_from_dict", "program_to_dict"]

@@ -12,6 +12,9 @@ Every operation exists twice and gives the same bits:
   keeps ``np.int16 * int`` in int16 and wraps silently, so every array is widened to int64
   first and the caller must keep intermediates below 2**62 (the realizations check this).
 
+NumPy is imported by the vectorized functions only, when first called: a firmware node that
+runs the scalar path (``hil mcu``) starts without it (``tests/test_startup_imports.py``).
+
 Rounding modes, for a right shift by ``s`` bits (``s > 0``):
 
 * ``"floor"``: arithmetic shift, toward -inf (what ``>>`` does on a two's-complement MCU);
@@ -27,17 +30,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, get_args
-
-import numpy as np
-import numpy.typing as npt
+from typing import TYPE_CHECKING, Literal, get_args
 
 from hil.errors import ParameterError
+
+if TYPE_CHECKING:  # the vectorized path imports numpy when it runs
+    import numpy as np
+    import numpy.typing as npt
+
+    IntArray = npt.NDArray[np.int64]
+    """int64 arrays of raw values (a type for annotations: import it under TYPE_CHECKING)."""
 
 __all__ = [
     "OVERFLOW_MODES",
     "ROUNDING_MODES",
-    "IntArray",
     "Overflow",
     "QFormat",
     "Rounding",
@@ -53,8 +59,6 @@ Rounding = Literal["floor", "nearest", "convergent"]
 Overflow = Literal["saturate", "wrap"]
 ROUNDING_MODES: tuple[str, ...] = get_args(Rounding)
 OVERFLOW_MODES: tuple[str, ...] = get_args(Overflow)
-
-IntArray = npt.NDArray[np.int64]
 
 
 def check_rounding_mode(mode: str) -> Rounding:
@@ -89,6 +93,8 @@ def shift_round_int(x: int, s: int, rounding: Rounding) -> int:
 
 def shift_round_array(x: IntArray, s: int, rounding: Rounding) -> IntArray:
     """Vectorized :func:`shift_round_int` on int64 arrays (same bits)."""
+    import numpy as np
+
     x = np.asarray(x, dtype=np.int64)
     if s <= 0:
         return x * np.int64(1 << -s)
@@ -115,6 +121,8 @@ def overflow_int(x: int, lo: int, hi: int, overflow: Overflow) -> int:
 
 def overflow_array(x: IntArray, lo: int, hi: int, overflow: Overflow) -> IntArray:
     """Vectorized :func:`overflow_int` on int64 arrays (same bits)."""
+    import numpy as np
+
     x = np.asarray(x, dtype=np.int64)
     if overflow == "saturate":
         return np.asarray(np.clip(x, lo, hi), dtype=np.int64)
@@ -278,6 +286,8 @@ class QFormat:
     # -- vectorized path (numpy int64) ---------------------------------------------------------
     def fit_array(self, raw: npt.ArrayLike, overflow: Overflow = "saturate") -> IntArray:
         """Vectorized :meth:`fit`."""
+        import numpy as np
+
         return overflow_array(np.asarray(raw, dtype=np.int64), self.min_raw, self.max_raw, overflow)
 
     def quantize_array(
@@ -287,6 +297,8 @@ class QFormat:
         overflow: Overflow = "saturate",
     ) -> IntArray:
         """Vectorized :meth:`quantize` (same bits for normal floats, |value * 2**frac| < 2**52)."""
+        import numpy as np
+
         v = np.asarray(values, dtype=np.float64)
         if not np.all(np.isfinite(v)):
             raise ParameterError("cannot quantize non-finite values")
@@ -305,6 +317,8 @@ class QFormat:
 
     def to_float_array(self, raw: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Vectorized :meth:`to_float`."""
+        import numpy as np
+
         return np.ldexp(np.asarray(raw, dtype=np.float64), -self.frac)
 
     def convert_array(
@@ -315,6 +329,8 @@ class QFormat:
         overflow: Overflow = "saturate",
     ) -> IntArray:
         """Vectorized :meth:`convert`."""
+        import numpy as np
+
         x = shift_round_array(np.asarray(raw, dtype=np.int64), src.frac - self.frac, rounding)
         return self.fit_array(x, overflow)
 
@@ -322,6 +338,8 @@ class QFormat:
         self, a: npt.ArrayLike, b: npt.ArrayLike, overflow: Overflow = "saturate"
     ) -> IntArray:
         """Vectorized :meth:`add`."""
+        import numpy as np
+
         return self.fit_array(
             np.asarray(a, dtype=np.int64) + np.asarray(b, dtype=np.int64), overflow
         )
@@ -336,6 +354,8 @@ class QFormat:
         overflow: Overflow = "saturate",
     ) -> IntArray:
         """Vectorized :meth:`mul`; the product must stay below 2**63 (word sum <= 63)."""
+        import numpy as np
+
         if fa.word + fb.word > 63:
             raise ParameterError(f"{fa.name} x {fb.name} products do not fit int64")
         p = np.asarray(a, dtype=np.int64) * np.asarray(b, dtype=np.int64)

@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import control
 import numpy as np
@@ -53,11 +53,13 @@ from .program import (
     quantize_graph,
 )
 from .qformat import (
-    IntArray,
     QFormat,
     check_overflow_mode,
     check_rounding_mode,
 )
+
+if TYPE_CHECKING:
+    from .qformat import IntArray
 
 __all__ = [
     "LinearRealization",

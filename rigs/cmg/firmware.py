@@ -39,10 +39,8 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from controllers.cache import cached_design
-from controllers.fixedpoint.program import ProgramRunner
+from controllers.fixedpoint.intprogram import ProgramRunner
 from controllers.fixedpoint.program_io import program_from_dict
 from controllers.pid import IntPID, PIDGains
 from firmware_sim.eeprom import (
@@ -53,13 +51,15 @@ from firmware_sim.eeprom import (
     ParamDef,
     ParamStore,
 )
-from firmware_sim.float_twin import FloatStateSpace
 from firmware_sim.node import AckResult, CycleModel, McuNode, NodeState
 from hil.protocol.codec import Frame
-from rigs.cmg.plant import RPM, TS, CMGParams
+from rigs.cmg.params import RPM, TS, CMGParams
 
-if TYPE_CHECKING:  # design time: python-control, scipy (a node runs the cached program)
+if TYPE_CHECKING:  # design time: numpy, python-control, scipy (a node runs the cached program)
+    import numpy as np
+
     from controllers.fixedpoint.realizations import LinearRealization
+    from firmware_sim.float_twin import FloatStateSpace
     from rigs.cmg.design import CMGHinfDesign
 
 __all__ = [
@@ -137,6 +137,8 @@ def _range_excitation(design: CMGHinfDesign) -> np.ndarray:
     """Controller inputs (counts) for the fixed-point range analysis: the deviation-form
     inputs of the paper's procedure run in floats, scaled so the references reach the
     travel limits (REF1_MAX_RAD / 0.3 rad), i.e. the worst reference steps the node accepts."""
+    import numpy as np
+
     from rigs.cmg.sim import simulate_procedure  # development-time model, not per tick
 
     run = simulate_procedure(design=design)
@@ -168,14 +170,17 @@ def build_fixed_controller() -> LinearRealization:
 
 #: Modules whose source computes the controller (part of the design cache key).
 DESIGN_MODULES = (
-    "rigs.cmg.design", "rigs.cmg.firmware", "rigs.cmg.sim", "rigs.cmg.plant", "controllers.hinf",
-    "controllers.minreal", "controllers.fixedpoint.statespace", "controllers.fixedpoint.program",
-    "controllers.fixedpoint.realizations", "controllers.fixedpoint.qformat",
-    "controllers.fixedpoint.analysis",
+    "rigs.cmg.design", "rigs.cmg.firmware", "rigs.cmg.sim", "rigs.cmg.plant", "rigs.cmg.params",
+    "controllers.hinf", "controllers.minreal", "controllers.fixedpoint.statespace",
+    "controllers.fixedpoint.program", "controllers.fixedpoint.intprogram",
+    "controllers.fixedpoint.linear", "controllers.fixedpoint.realizations",
+    "controllers.fixedpoint.qformat", "controllers.fixedpoint.analysis",
 )
 
 
 def _build_payload() -> dict[str, Any]:
+    import numpy as np
+
     from controllers.fixedpoint.program_io import program_to_dict
     from rigs.cmg.design import controller_in_counts
 
@@ -189,6 +194,8 @@ def _build_payload() -> dict[str, Any]:
 def _design_facts(real: LinearRealization) -> dict[str, Any]:
     """The design's facts for the run report: margins, orders, removed poles, discretization
     and the fixed-point realization (formats, headroom, pole displacement)."""
+    import numpy as np
+
     from controllers.fixedpoint.analysis import realization_facts
 
     d = hinf_design()
@@ -357,6 +364,8 @@ class CMGController(McuNode):
     def _enter_hinf(self) -> None:
         if self.params.get("CTRL") == 1:
             if self.floating is None:
+                from firmware_sim.float_twin import FloatStateSpace  # numpy: only when chosen
+
                 self.floating = FloatStateSpace(controller_payload()["k2d"], DAC_MAX)
             self.hinf = self.floating
         else:

@@ -24,7 +24,7 @@ from typing import Any
 from firmware_sim.eeprom import PTYPE_UINT8, PTYPE_UINT16, ParamDef, ParamStore
 from firmware_sim.node import CycleModel, McuNode, NodeState
 from hil.protocol.codec import Frame
-from rigs.ugv.plant import Q_OMEGA, Q_SERVO, Q_VBL, Q_VS, UGVParams
+from rigs.ugv.params import Q_OMEGA, Q_SERVO, Q_VBL, Q_VS, UGVParams
 
 __all__ = ["KINV_BL", "KINV_S", "ArmNode"]
 

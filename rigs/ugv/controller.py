@@ -9,7 +9,8 @@ Each tick (on ``UGV_ATT``, 200 Hz), all integer:
 3. outer law: RFL (``CTRL`` = 0) ν = ν_r + α(φ), α = M g r_w (φ − sinφ) by its series
    φ³/6 − φ⁵/120 (Q16; error < 1e-7 rad at |φ| < 0.5 rad); Jacobian (``CTRL`` = 1) ν = ν_r;
    then |ν| ≤ ``TAU_MAX`` (Q8.8 N·m);
-4. allocation χ = χ0 + g·ν (:func:`rigs.ugv.plant.allocation`, integers rad²/s²), rotor speed
+4. allocation χ = χ0 + g·ν (:func:`rigs.ugv.plant.allocation`, integers rad²/s², rounded from
+   its exact solution :func:`rigs.ugv.params.allocation_exact`), rotor speed
    Ω_i = ⁴√(χ_i² + χ_{i+3}²) by two integer square roots (Q4 rad/s, ≤ 900 rad/s: a clamp is
    "saturated"), servo angle θ_i = atan2(χ_i, χ_{i+3}) by a 16-step integer CORDIC (Q12 rad);
 5. ``UGV_ARM_CMD`` to each arm node (its node ID in the frame ID), echoing the seq.
@@ -30,24 +31,26 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from controllers.fixedpoint.program import ProgramRunner
+from controllers.fixedpoint.intprogram import ProgramRunner
 from controllers.fixedpoint.program_io import program_from_dict
 from firmware_sim.eeprom import PTYPE_INT16, PTYPE_UINT8, PTYPE_UINT16, ParamDef, ParamStore
-from firmware_sim.float_twin import FloatStateSpace
 from firmware_sim.node import AckResult, CycleModel, McuNode, NodeState
 from hil.protocol.codec import Frame
-from rigs.ugv.plant import ARM_NODES, Q_OMEGA, Q_SERVO, UGVParams, allocation
+from rigs.ugv.params import ARM_NODES, Q_OMEGA, Q_SERVO, UGVParams, allocation_exact
 from rigs.ugv.realize import LAWS, Q_TAU, controller_payload
+
+if TYPE_CHECKING:  # the float twin (numpy) is built when IMPL = 1 asks for it
+    from firmware_sim.float_twin import FloatStateSpace
 
 __all__ = ["BalanceController", "UGVCommand", "iatan2", "iroot4"]
 
 _P = UGVParams()
-_CHI0, _G = allocation(_P)
-CHI0 = [round(float(v)) for v in _CHI0]
+_CHI0, _G = allocation_exact(_P)
+CHI0 = [round(v) for v in _CHI0]
 """Hover χ, rad²/s² (integers)."""
-G_Q4 = [round(float(v) * 16) for v in _G]
+G_Q4 = [round(v * 16) for v in _G]
 """∂χ/∂ν, rad²/s² per N·m, Q4."""
 OMEGA_MAX_Q4 = round(_P.omega_max * (1 << Q_OMEGA))
 SERVO_MAX_Q12 = math.floor(_P.servo_max * (1 << Q_SERVO))
@@ -123,9 +126,10 @@ class BalanceController(McuNode):
         payload = controller_payload()
         self.fixed = [ProgramRunner(program_from_dict(payload[law]["program"]),
                                     payload[law]["kind"]) for law in LAWS]
-        self.floats = [FloatStateSpace(payload[law]["kd"], TAU_LIMIT_Q12) for law in LAWS]
+        self._kd = [payload[law]["kd"] for law in LAWS]
+        self._floats: list[FloatStateSpace] | None = None
         # multiply-accumulates per tick of both programs: (n + 1)² for an n-state SISO law
-        self.macs = sum((f.A.shape[0] + 1) ** 2 for f in self.floats)
+        self.macs = sum((len(kd["A"]) + 1) ** 2 for kd in self._kd)
         self.law = 0
         self.seq = 0
         self.phi = 0  # measured roll, Q16 rad
@@ -195,10 +199,20 @@ class BalanceController(McuNode):
         self.inject_k = 1
         return AckResult.ACCEPTED
 
+    @property
+    def floats(self) -> list[FloatStateSpace]:
+        """Both laws' float twins (``IMPL`` = 1), built on first use from zero state: numpy
+        is imported then, not when the node starts."""
+        if self._floats is None:
+            from firmware_sim.float_twin import FloatStateSpace
+
+            self._floats = [FloatStateSpace(kd, TAU_LIMIT_Q12) for kd in self._kd]
+        return self._floats
+
     def _reset_laws(self) -> None:
         for r in self.fixed:
             r.reset()
-        for f in self.floats:
+        for f in self._floats or ():
             f.reset()
 
     def on_arm(self) -> None:

@@ -67,11 +67,32 @@ import numpy.typing as npt
 from hil.errors import ConfigError
 from hil.plants.base import PlantModel, SensorFrame, check_substeps
 from hil.protocol.codec import Frame
+from rigs.ugv.params import (
+    ARM_NODES,
+    CHI1_BIAS,
+    CTRL_NODE,
+    LABELS,
+    Q_OMEGA,
+    Q_PHI,
+    Q_SERVO,
+    Q_VBL,
+    Q_VS,
+    TS,
+    UGVParams,
+    allocation_system,
+    wrench_rows,
+)
 
 __all__ = [
     "ARM_NODES",
+    "CHI1_BIAS",
     "CTRL_NODE",
     "LABELS",
+    "Q_OMEGA",
+    "Q_PHI",
+    "Q_SERVO",
+    "Q_VBL",
+    "Q_VS",
     "TS",
     "Disturbances",
     "UGVParams",
@@ -89,67 +110,6 @@ __all__ = [
 
 FloatArray = npt.NDArray[np.float64]
 
-CTRL_NODE = 1
-"""Node ID of the balance controller."""
-TS = 0.005
-"""Controller period, s (200 Hz: the scenarios' rate and the designs' sample time)."""
-ARM_NODES = (2, 3, 4)
-"""Node IDs of the three arm (ESC + servo) nodes, rotors 1, 2, 3."""
-
-Q_PHI = 16  # UGV_ATT phi, p: Q16 rad, rad/s
-Q_OMEGA = 4  # Ω: Q4 rad/s
-Q_SERVO = 12  # θ: Q12 rad
-Q_VBL = 4  # V_bl: Q4
-Q_VS = 1  # V_s: Q1
-CHI1_BIAS = 150_000.0
-"""Rotor 1's sin component Ω1²·sinθ1 held by the allocation, rad²/s² (A; see
-:func:`allocation`)."""
-
-
-@dataclass(frozen=True)
-class UGVParams:
-    """The vehicle's parameters, SI units (see the module docstring for the P/A table)."""
-
-    tau_bl: float = 0.035
-    k_bl: float = 10.81
-    tau_s: float = 0.018
-    k_s: float = 0.02
-    omega_max: float = 900.0
-    F_z: float = 5.0
-    M: float = 5.1
-    r_w: float = 0.25
-    l_arm: float = 0.20
-    I_xx: float = 0.369
-    k_f: float = 1e-5
-    k_t: float = 2e-7
-    I_p: float = 3e-5
-    servo_max: float = math.pi
-    g: float = 9.81
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"UGVParams.{f.name}: must be finite and > 0, got {v!r}")
-
-    @property
-    def a_gravity(self) -> float:
-        """M·g·r_w / I_xx, 1/s² (the square of the open-loop roll pole)."""
-        return self.M * self.g * self.r_w / self.I_xx
-
-    @property
-    def pole(self) -> float:
-        """Open-loop roll pole √(M·g·r_w/I_xx), rad/s (5.82 with the A values)."""
-        return math.sqrt(self.a_gravity)
-
-
-LABELS: dict[str, str] = {
-    "tau_bl": "P", "k_bl": "P", "tau_s": "P", "k_s": "P", "omega_max": "P", "F_z": "P",
-    "M": "A", "r_w": "A", "l_arm": "A", "I_xx": "A", "k_f": "A", "k_t": "A", "I_p": "A",
-    "servo_max": "A", "g": "A",
-}
-"""(P) paper / (A) assumed, per :class:`UGVParams` field."""
-
 
 def chi_of(omega: Sequence[float], theta: Sequence[float]) -> FloatArray:
     """χ = [Ω_i² sinθ_i (i = 1..3), Ω_i² cosθ_i (i = 1..3)], rad²/s²."""
@@ -161,16 +121,8 @@ def chi_of(omega: Sequence[float], theta: Sequence[float]) -> FloatArray:
 def wrench_matrix(p: UGVParams) -> FloatArray:
     """The 6×6 map χ → [F_x, F_y, F_z, τ_x, τ_y, τ_z] (N, N·m) of eqs. (9), (11), (12):
     ``[k_f H_f; k_f H_t − k_t H_f]`` (the torques about the contact point, without gravity and
-    gyroscopic terms)."""
-    s3 = math.sqrt(3.0) / 2.0
-    a = p.r_w - p.l_arm / 2.0
-    b = p.r_w / 2.0 - p.l_arm
-    hf = np.array([[-1.0, 0.5, 0.5, 0, 0, 0], [0, 0, 0, -1.0, -1.0, -1.0],
-                   [0, -s3, s3, 0, 0, 0]])
-    ht = np.array([[0, 0, 0, p.l_arm + p.r_w, a, a], [-p.l_arm - p.r_w, b, b, 0, 0, 0],
-                   [0, 0, 0, 0, s3 * p.l_arm, -s3 * p.l_arm]])
-    out: FloatArray = np.vstack([p.k_f * hf, p.k_f * ht - p.k_t * hf])
-    return out
+    gyroscopic terms): :func:`rigs.ugv.params.wrench_rows` as an array."""
+    return np.array(wrench_rows(p), dtype=float)
 
 
 def allocation(p: UGVParams) -> tuple[FloatArray, FloatArray]:
@@ -191,10 +143,10 @@ def allocation(p: UGVParams) -> tuple[FloatArray, FloatArray]:
     With F_x = 0, F_z = 5 N, τ_z = 0 and τ_x kept, |τ_x| reaches ~4.8 N·m at 900 rad/s
     (gravity at the initial 0.18 rad: 2.24 N·m). Returns (χ0, g) in rad²/s² and rad²/s² per N·m.
     """
-    w = wrench_matrix(p)
-    rows = np.vstack([w[0], w[2], w[5], w[3], [1.0, 0, 0, 0, 0, 0], [0, 0, 0, 1.0, -1.0, -1.0]])
-    chi0 = np.linalg.solve(rows, np.array([0.0, p.F_z, 0.0, 0.0, CHI1_BIAS, 0.0]))
-    g = np.linalg.solve(rows, np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0]))
+    rows, rhs0, rhs_g = allocation_system(p)
+    m = np.array(rows, dtype=float)
+    chi0 = np.linalg.solve(m, np.array(rhs0, dtype=float))
+    g = np.linalg.solve(m, np.array(rhs_g, dtype=float))
     chi0[np.abs(chi0) < 1e-9 * np.max(np.abs(chi0))] = 0.0  # exact zeros stay zeros
     return chi0, g
 

@@ -15,7 +15,7 @@ pulse) times 2 (:func:`range_excitation`), one guard bit.
 
 Both laws' programs, their float matrices (the float twin) and the design facts are one cache
 entry (:func:`controller_payload`, :mod:`controllers.cache`): a node starts without
-python-control or scipy.
+python-control, scipy or numpy (numpy is imported here only when the design is built).
 """
 
 from __future__ import annotations
@@ -24,13 +24,12 @@ import functools
 import math
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-import numpy.typing as npt
-
 from controllers.cache import cached_design
 
 if TYPE_CHECKING:
     import control as ct
+    import numpy as np
+    import numpy.typing as npt
 
     from controllers.fixedpoint.realizations import LinearRealization
     from rigs.ugv.design import UGVDesign
@@ -44,10 +43,11 @@ LAWS = ("rfl", "jacobian")
 """CTRL = 0 → "rfl", 1 → "jacobian"."""
 
 DESIGN_MODULES = (
-    "rigs.ugv.design", "rigs.ugv.realize", "rigs.ugv.plant", "controllers.hinf",
-    "controllers.minreal", "controllers.fixedpoint.statespace", "controllers.fixedpoint.program",
-    "controllers.fixedpoint.realizations", "controllers.fixedpoint.qformat",
-    "controllers.fixedpoint.analysis",
+    "rigs.ugv.design", "rigs.ugv.realize", "rigs.ugv.plant", "rigs.ugv.params",
+    "controllers.hinf", "controllers.minreal", "controllers.fixedpoint.statespace",
+    "controllers.fixedpoint.program", "controllers.fixedpoint.intprogram",
+    "controllers.fixedpoint.linear", "controllers.fixedpoint.realizations",
+    "controllers.fixedpoint.qformat", "controllers.fixedpoint.analysis",
 )
 
 
@@ -62,8 +62,9 @@ def designs() -> dict[str, UGVDesign]:
 def controller_in_counts(kd: ct.StateSpace) -> ct.StateSpace:
     """``Kd`` (rad → N·m) in MCU counts (Q16 rad → Q12 N·m), same dt."""
     import control as ct
+    import numpy as np
 
-    from rigs.ugv.plant import Q_PHI
+    from rigs.ugv.params import Q_PHI
 
     si, so = 2.0 ** -Q_PHI, 2.0 ** Q_TAU
     a, b, c, d = (np.asarray(m, dtype=float) for m in (kd.A, kd.B, kd.C, kd.D))
@@ -75,9 +76,10 @@ def range_excitation(d: UGVDesign, seconds: float = 14.0) -> npt.NDArray[np.floa
     actuator lags), Tustin controller, φ(0) = 0.18 rad (the least-norm state), then a
     0.13 rad half-sine output pulse over 10–12 s; times 2."""
     import control as ct
+    import numpy as np
 
     from rigs.ugv.design import actuator_lag, rfl_model
-    from rigs.ugv.plant import Q_PHI
+    from rigs.ugv.params import Q_PHI
 
     roll = ct.series(ct.ss(actuator_lag()), rfl_model(lag=False))  # lag states first
     gd = ct.sample_system(ct.ss(roll), d.Ts, "zoh")
@@ -112,6 +114,8 @@ def build_fixed(law: str) -> LinearRealization:
 
 
 def _build_payload() -> dict[str, Any]:
+    import numpy as np
+
     from controllers.fixedpoint.analysis import realization_facts
     from controllers.fixedpoint.program_io import program_to_dict
     from rigs.ugv.design import design_facts
@@ -132,7 +136,7 @@ def _build_payload() -> dict[str, Any]:
 @functools.cache
 def controller_payload() -> dict[str, Any]:
     """Both laws' fixed-point programs, float matrices and design facts, from the cache."""
-    from rigs.ugv.plant import TS
+    from rigs.ugv.params import TS
 
     res = cached_design("ugv_hinf", {"Ts": TS}, DESIGN_MODULES, _build_payload)
     payload: dict[str, Any] = res.payload
