@@ -1,14 +1,20 @@
-"""A node process imports only what it runs: no python-control, no scipy (issue 16).
+"""A node process imports only what it runs: no python-control, no scipy, no numpy (issue 16).
 
 ``import control`` alone took 3.9 s on the CI machine under load and every MCU process paid
-it, although the firmware runs integer code. Each check runs in a fresh interpreter.
+it, although the firmware runs integer code. Each check runs in a fresh interpreter; every
+shipped firmware is also started as the real ``hil mcu`` process and its import log read up to
+its ready line.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import select
+import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -59,6 +65,115 @@ NO_NUMPY = {
 @pytest.mark.parametrize("what", sorted(NO_NUMPY))
 def test_integer_firmware_does_not_load_numpy(what: str) -> None:
     code = PROBE.format(imports=NO_NUMPY[what], heavy=("numpy",))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [], what
+
+
+# --- every shipped firmware, started as the real ``hil mcu`` process (issue 16) -------------
+
+#: libraries a node process must not load before its ready line: numpy included (0.1-0.2 s of
+#: each start on the 2-vCPU machine, 2026-12-17), and every design-time library
+NODE_HEAVY = frozenset({"numpy", "scipy", "control", "matplotlib", "sympy", "slycot"})
+
+#: node ID and --options of a firmware that cannot start alone as node 1 without options
+NODE_ARGS: dict[str, tuple[int, dict[str, object]]] = {"pq_fc": (3, {"esc_nodes": [1, 2]})}
+
+#: firmware that starts from the design cache (``controllers.cache``): with the cache off it
+#: designs at start, which needs numpy and python-control
+CACHED_DESIGN = frozenset({"cmg_controller", "ugv_balance"})
+
+
+def _shipped_firmwares() -> list[str]:
+    from firmware_sim.runner import FIRMWARES
+
+    return sorted(FIRMWARES)
+
+
+def imported_before_ready(args: list[str], log: Path, env: dict[str, str] | None = None,
+                          timeout_s: float = 120.0) -> set[str]:
+    """Top-level packages ``python -X importtime ARGS`` imported until its first stdout line
+    (its ready line), read from the import-time log (stderr, to ``log``); then it is stopped."""
+    with log.open("wb") as err:
+        proc = subprocess.Popen([sys.executable, "-X", "importtime", *args], env=env,
+                                stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL)
+        try:
+            assert proc.stdout is not None
+            ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+            line = proc.stdout.readline() if ready else b""
+            assert line, f"{args}: no ready line within {timeout_s} s (stderr in {log})"
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    # stderr was written while running: the lines up to the ready line are all there, and a
+    # module imported after it (at the stop) can only add names, never hide one
+    names = set()
+    for row in log.read_text(errors="replace").splitlines():
+        if row.startswith("import time:") and "|" in row:
+            names.add(row.rsplit("|", 1)[1].strip().split(".")[0])
+    return names - {"cumulative"}
+
+
+@pytest.fixture(scope="module")
+def warm_node_env() -> dict[str, str]:
+    """The environment of the node processes, once every shipped firmware was built in a
+    process of its own (so a cold design cache is filled first, as the first ``hil run`` of a
+    rig fills it; a node that had to design at start may import what it likes)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    code = ("import json, sys\nfrom firmware_sim.runner import make_node\n"
+            "for fw, node, opts in json.loads(sys.argv[1]):\n"
+            "    make_node(fw, node, options=opts)\n")
+    todo = [[fw, *NODE_ARGS.get(fw, (1, {}))] for fw in _shipped_firmwares()]
+    subprocess.run([sys.executable, "-c", code, json.dumps(todo)], env=env, check=True,
+                   capture_output=True, timeout=600)
+    return env
+
+
+@pytest.mark.parametrize("firmware", _shipped_firmwares())
+def test_node_process_loads_no_numpy_nor_design_libraries(
+        firmware: str, warm_node_env: dict[str, str], tmp_path: Path) -> None:
+    """``hil mcu --firmware NAME`` (as ``hil run`` and bench_startup start it) imports no
+    numpy, scipy, python-control or matplotlib before it says it is ready."""
+    from controllers.cache import cache_dir
+
+    if firmware in CACHED_DESIGN and cache_dir() is None:
+        pytest.skip("HILGATE_DESIGN_CACHE=off: this firmware designs at start")
+    node, opts = NODE_ARGS.get(firmware, (1, {}))
+    args = ["-m", "hil.cli", "mcu", "--firmware", firmware, "--node", str(node), "--lockstep",
+            "--bus", f"hilmesh:startup_{firmware}?runtime_dir={tmp_path}",
+            *(["--options", json.dumps(opts)] if opts else [])]
+    names = imported_before_ready(args, tmp_path / "importtime.log", warm_node_env)
+    assert {"firmware_sim", "can"} <= names, "the import log was not read"
+    assert sorted(names & NODE_HEAVY) == [], firmware
+
+
+def test_the_process_probe_can_fail(tmp_path: Path) -> None:
+    names = imported_before_ready(["-c", "import numpy, sys; print('ready', flush=True)"],
+                                  tmp_path / "importtime.log")
+    assert "numpy" in names
+
+
+#: the modules a state-space firmware node runs, imported as the runner imports them
+STATE_SPACE_NODES = {
+    "CMG controller": "import rigs.cmg.firmware, rigs.cmg.params",
+    "UGV balance controller and arm": "import rigs.ugv.controller, rigs.ugv.arm, rigs.ugv.params",
+    "planar quad ESC and flight controller": "import rigs.planar_quad.esc, "
+                                             "rigs.planar_quad.firmware",
+    "integer program executor and its JSON form":
+        "import controllers.fixedpoint.intprogram, controllers.fixedpoint.program_io\n"
+        "from controllers.fixedpoint import IntProgram, QFormat\n"
+        "QFormat(24, 0).quantize(0.5)",
+}
+
+
+@pytest.mark.parametrize("what", sorted(STATE_SPACE_NODES))
+def test_state_space_firmware_modules_do_not_load_numpy(what: str) -> None:
+    code = PROBE.format(imports=STATE_SPACE_NODES[what], heavy=tuple(sorted(NODE_HEAVY)))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=120)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == [], what

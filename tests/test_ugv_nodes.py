@@ -13,6 +13,8 @@ from firmware_sim.node import AckResult, NodeCommand
 from hil.protocol.codec import Codec, Frame
 from rigs.ugv.arm import ArmNode
 from rigs.ugv.controller import (
+    CHI0,
+    G_Q4,
     BalanceController,
     UGVCommand,
     alpha_q12,
@@ -20,10 +22,31 @@ from rigs.ugv.controller import (
     iroot4,
     omega_servo_of_tau,
 )
+from rigs.ugv.params import allocation_exact
 from rigs.ugv.plant import UGVParams, allocation, commands_of_chi
 
 CODEC = Codec()
 P = UGVParams()
+
+
+@pytest.mark.parametrize("changes", [{}, {"F_z": 7.5}, {"l_arm": 0.17, "r_w": 0.3},
+                                     {"k_f": 1.3e-5, "k_t": 3e-7}, {"M": 4.2, "g": 9.80665}])
+def test_exact_allocation_rounds_to_the_float_solution_integers(changes: dict[str, float]
+                                                                ) -> None:
+    """The node's integer allocation (exact rationals, no numpy at start) is the integers the
+    float solve (numpy, :func:`rigs.ugv.plant.allocation`) rounds to, and within its rounding
+    errors of it."""
+    p = UGVParams(**changes)
+    chi0_f, g_f = allocation(p)
+    chi0_x, g_x = allocation_exact(p)
+    assert [round(float(v)) for v in chi0_f] == [round(v) for v in chi0_x]
+    assert [round(float(v) * 16) for v in g_f] == [round(v * 16) for v in g_x]
+    scale = max(abs(float(v)) for v in chi0_f)
+    assert max(abs(float(a) - float(b)) for a, b in zip(chi0_f, chi0_x, strict=True)) \
+        < 1e-9 * scale
+    if not changes:
+        assert [round(float(v)) for v in chi0_f] == CHI0
+        assert [round(float(v) * 16) for v in g_f] == G_Q4
 
 
 def test_integer_atan2_root_and_rfl_term_against_floats() -> None:
@@ -210,3 +233,26 @@ def test_gateway_telemetry_commands_and_refusals() -> None:
     from types import SimpleNamespace
 
     assert ext.on_command(SimpleNamespace(command=31010)) is None  # not ours (the CMG's)
+
+
+def test_float_twin_is_built_when_impl_asks_for_it_and_starts_from_zero() -> None:
+    """IMPL = 1: the float twins (numpy) are built on first use, from zero state, and see
+    every tick's input from then on, as twins built at start and reset on arm did."""
+    import numpy as np
+
+    from firmware_sim.float_twin import FloatStateSpace
+    from rigs.ugv.realize import LAWS, controller_payload
+
+    store = ParamStore(BalanceController.table())
+    store.write(store.index("IMPL"), 1)
+    c = BalanceController(1, store, 0.005)
+    assert c._floats is None  # not built at start
+    assert _cmd(c, NodeCommand.ARM, 0) == AckResult.ACCEPTED
+    refs = [FloatStateSpace(controller_payload()[law]["kd"], 32767) for law in LAWS]
+    for k, phi in enumerate((0.05, 0.04, 0.02, -0.01, 0.0, 0.03)):
+        _tick(c, phi, k + 1)
+        for r in refs:
+            r.step_vec([-round(phi * 65536)])
+    assert c._floats is not None
+    for mine, ref in zip(c.floats, refs, strict=True):
+        assert np.array_equal(mine.x, ref.x) and np.any(mine.x != 0.0)
