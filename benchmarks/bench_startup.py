@@ -4,8 +4,9 @@ process: start to ready ≤ 0.5 s").
 
 Each process is started on its own (``python -m hil.cli mcu --firmware NAME --node N --bus
 hilmesh:CHANNEL --lockstep``, or ``plant --model NAME ...``) and timed from ``Popen`` to its
-first stdout line (the ready line the orchestrator waits for), monotonic clock; then it is
-stopped by PID (SIGTERM). With ``--baseline DIR`` the same process of a baseline source tree
+first stdout line (the ready line the orchestrator waits for), monotonic clock; its peak RSS
+up to then (``VmHWM`` of ``/proc/PID/status``, MB) is read at that line; then it is stopped by
+PID (SIGTERM). With ``--baseline DIR`` the same process of a baseline source tree
 runs alternately in each repeat. Medians of ``--repeat`` runs; the JSON has the CPU model,
 the load average before and after, and whether ``PYTHONDONTWRITEBYTECODE`` was set (then every
 start compiles the project's modules from source).
@@ -42,9 +43,22 @@ FIRMWARE_ARGS: dict[str, tuple[int, str | None]] = {
 }
 
 
-def time_to_ready(tree: Path, args: list[str], timeout_s: float = 60.0) -> float | None:
+def peak_rss_mb(pid: int) -> float | None:
+    """Peak resident set size of process ``pid`` so far (``VmHWM``), MB; None if unreadable."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def time_to_ready(tree: Path, args: list[str], timeout_s: float = 60.0
+                  ) -> tuple[float | None, float | None]:
     """Seconds from start to the first stdout line of ``python -m hil.cli ARGS`` in ``tree``
-    (None: it exited or said nothing in time)."""
+    (None: it exited or said nothing in time) and the peak RSS (MB) at that line."""
     env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONUNBUFFERED": "1"}
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", *args], cwd=tree, env=env,
@@ -56,7 +70,8 @@ def time_to_ready(tree: Path, args: list[str], timeout_s: float = 60.0) -> float
         ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
         line = proc.stdout.readline() if ready else b""
         took = time.monotonic() - t0
-        return took if line else None
+        rss = peak_rss_mb(proc.pid) if line else None
+        return (took if line else None), rss
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -113,16 +128,19 @@ def main(argv: list[str] | None = None) -> int:
         "start_to_ready_s": {},
     }
     samples: dict[str, dict[str, list[float]]] = {k: {t: [] for t in trees} for k in kinds}
+    rss: dict[str, dict[str, list[float]]] = {k: {t: [] for t in trees} for k in kinds}
     failed: dict[str, dict[str, int]] = {k: {t: 0 for t in trees} for k in kinds}
     side: dict[str, list[float]] = {t: [] for t in trees}
     for _ in range(a.repeat):
         for kind, args in kinds.items():
             for label, tree in trees.items():
-                took = time_to_ready(tree, args)
+                took, mb = time_to_ready(tree, args)
                 if took is None:
                     failed[kind][label] += 1
                 else:
                     samples[kind][label].append(took)
+                if mb is not None:
+                    rss[kind][label].append(mb)
         for label, tree in trees.items():
             if (tree / "hil" / "rig" / "sidejobs.py").is_file():
                 side[label].append(sidejobs_preload(tree))
@@ -131,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
             label: {"median": round(median(v), 3) if v else None,
                     "min": round(min(v), 3) if v else None, "failed": failed[kind][label]}
             for label, v in samples[kind].items()}
+    doc["peak_rss_at_ready_mb"] = {
+        kind: {label: round(median(v), 1) if v else None for label, v in rss[kind].items()}
+        for kind in kinds}
     doc["sidejobs_first_job_s"] = {label: round(median(v), 3) if v else None
                                    for label, v in side.items()}
     doc["loadavg_after"] = os.getloadavg()

@@ -53,7 +53,8 @@ CHI1_BIAS = 150_000.0
 
 @dataclass(frozen=True)
 class UGVParams:
-    """The vehicle's parameters, SI units (see the module docstring for the P/A table)."""
+    """The vehicle's parameters, SI units (the P/A table with their meanings is in the
+    docstring of :mod:`rigs.ugv.plant`)."""
 
     tau_bl: float = 0.035
     k_bl: float = 10.81
