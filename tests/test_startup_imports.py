@@ -164,6 +164,8 @@ STATE_SPACE_NODES = {
     "UGV balance controller and arm": "import rigs.ugv.controller, rigs.ugv.arm, rigs.ugv.params",
     "planar quad ESC and flight controller": "import rigs.planar_quad.esc, "
                                              "rigs.planar_quad.firmware",
+    "every shipped rig's gateway extension (the gateway process loads them)":
+        "import rigs.cmg.gateway, rigs.ugv.gateway, rigs.planar_quad.gateway, rigs.os4.gateway",
     "integer program executor and its JSON form":
         "import controllers.fixedpoint.intprogram, controllers.fixedpoint.program_io\n"
         "from controllers.fixedpoint import IntProgram, QFormat\n"

@@ -28,7 +28,7 @@ from gateway.api import GatewayServiceAPI
 from gateway.extensions import GatewayExtension
 from hil.errors import PeerTimeoutError
 from hil.protocol.codec import Frame
-from rigs.cmg.plant import RPM, CMGParams
+from rigs.cmg.params import RPM, CMGParams
 
 __all__ = ["ACTIONS", "CMGExtension", "CMGTelemetry"]
 
