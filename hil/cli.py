@@ -152,21 +152,22 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def _cmd_run(a: argparse.Namespace) -> int:
-    from hil.rig.scenario import load_scenario, resolve_settings
-
-    stage = _stage_printer(a.quiet)
-    sc = load_scenario(a.scenario)
-    settings = resolve_settings(sc, cli={"mode": a.mode, "bus": a.bus, "mavlink": a.mavlink,
-                                         "pin": a.pin, "param_encoding": a.param_encoding})
-    if a.inprocess:
-        from hil.rig.inprocess import check_inprocess
-
-        check_inprocess(sc, settings)
     from hil.rig.sidejobs import SideJobs
 
-    # the second process (rig.dbc, scenario-only references, figures) starts now; it imports
-    # matplotlib with its first job, once the rig is up
+    stage = _stage_printer(a.quiet)
+    # the second process (rig.dbc, scenario-only references, figures) starts first: it imports
+    # matplotlib while this process imports the rest, loads the scenario and starts the rig
     with SideJobs.start() as jobs:
+        from hil.rig.scenario import load_scenario, resolve_settings
+
+        sc = load_scenario(a.scenario)
+        settings = resolve_settings(sc, cli={"mode": a.mode, "bus": a.bus,
+                                             "mavlink": a.mavlink, "pin": a.pin,
+                                             "param_encoding": a.param_encoding})
+        if a.inprocess:
+            from hil.rig.inprocess import check_inprocess
+
+            check_inprocess(sc, settings)
         _check_rig(sc, settings, a.out, gcs=True)
         from hil.rig.orchestrator import default_out_dir, run_scenario
 

@@ -40,14 +40,30 @@ def test_a_job_in_the_child_writes_what_the_inline_call_writes(jobs: SideJobs,
     jobs.call(write_rig_dbc, sc, tmp_path / "child.dbc")
     probe = jobs.submit(os.getpid)
     assert probe.result() == jobs.pid
-    # it only fills the CPU gaps the rig leaves (the timelines were 15-30 % slower otherwise)
-    assert os.sched_getscheduler(jobs.pid) == os.SCHED_IDLE
     jobs.finish()
     assert jobs.ran_here == 0  # the child did it
     write_rig_dbc(sc, tmp_path / "here.dbc")
     child = (tmp_path / "child.dbc").read_bytes()
     assert child and child == (tmp_path / "here.dbc").read_bytes()
     jobs.finish()  # idempotent
+
+
+def test_the_child_is_idle_during_a_timeline_and_normal_around_it(jobs: SideJobs) -> None:
+    """Normal priority while the rig starts (its import fills a free core), idle while a
+    timeline runs (it only fills the CPU gaps the rig leaves: the timelines were 15-30 % slower
+    otherwise), normal again after it where the system permits raising it back."""
+    assert jobs.pid is not None
+    assert jobs.submit(os.sched_getscheduler, 0).result() == os.SCHED_OTHER
+    jobs.background()
+    assert os.sched_getscheduler(jobs.pid) == os.SCHED_IDLE
+    assert jobs.submit(os.sched_getscheduler, 0).result() == os.SCHED_IDLE  # as it sees itself
+    restored = jobs.foreground()
+    assert (os.sched_getscheduler(jobs.pid) == os.SCHED_OTHER) is restored
+    if os.geteuid() == 0:  # CAP_SYS_NICE: raising it back is permitted
+        assert restored
+    assert jobs.foreground()  # nothing left to restore
+    jobs.finish()
+    assert jobs.ran_here == 0
 
 
 def test_a_job_that_fails_in_the_child_raises_its_error_in_the_run(jobs: SideJobs,

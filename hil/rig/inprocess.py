@@ -302,6 +302,8 @@ def run_inprocess(
         results["params"] = rig.gcs.fetch_params()
         say(f"{len(results['params'])} parameters fetched; timeline running")
         rig.logger.start_recording()
+        if jobs is not None:  # the side process only fills the gaps the timeline leaves
+            jobs.background()
         t_start, cpu_start = time.monotonic(), time.process_time()
         for k in sorted(groups):
             rig.run_until(k)
@@ -315,6 +317,8 @@ def run_inprocess(
         results["wall_s"] = time.monotonic() - t_start
         results["timeline_cpu_s"] = time.process_time() - cpu_start  # this process: all of it
     finally:
+        if jobs is not None:
+            jobs.foreground()
         frames = list(rig.logger.frames) if rig.logger else []
         statustexts = list(rig.gcs.statustexts) if rig.gcs else []
         rig.close()

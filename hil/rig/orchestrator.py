@@ -542,6 +542,8 @@ def run_scenario(
             stage(f"{len(results['params'])} parameters fetched; timeline running")
         # real time: the t = 0 actions (parameters, arming) run with the plant held at its
         # initial state, as lockstep runs them; the plant's clock starts after them
+        if jobs is not None:  # the side process only fills the gaps the rig leaves
+            jobs.background()
         rig.start_recording(hold=not lockstep)
         results["clock"] = "simulated" if lockstep else "monotonic"
         t_start = time.monotonic()
@@ -573,6 +575,8 @@ def run_scenario(
                 _sleep_until(t_start + sc.duration_s)
         results["wall_s"] = time.monotonic() - t_start
     finally:
+        if jobs is not None:
+            jobs.foreground()
         frames = list(rig.logger.frames) if rig.logger else []
         statustexts = list(rig.gcs.statustexts) if rig.gcs else []
         # frames the logger's bus lost (a full FIFO: a starved logger thread), where the bus

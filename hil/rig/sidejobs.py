@@ -4,10 +4,13 @@ A run's report phase has parts that depend only on data the run already has and 
 part reads: the figures (``report.png``, ``fig6_tracking.png``...) and ``rig.dbc``. Drawn in the
 ``hil run`` process they add their CPU time to the command's wall time, and the figures first
 import matplotlib (about 0.6 s on the 2-vCPU machine, 2026-12-17). :class:`SideJobs` starts
-one helper process (``python -m hil.rig.sidejobs``) when the run starts. Its first job,
-``rig.dbc``, comes once the rig is up; the child then imports matplotlib and cantools while
-the timeline runs, writes ``rig.dbc``, and draws each figure the analysis sends while the run
-process writes ``can.log``, the time series and ``run.mcap`` on the other core.
+one helper process (``python -m hil.rig.sidejobs``) as the command starts, before it loads the
+scenario: the child imports matplotlib and cantools at once, on the core the run's own imports
+and the rig's start leave free. Its first job, ``rig.dbc``, comes once the rig is up; the
+timeline puts it at idle priority (:meth:`SideJobs.background`) while it computes what the
+analysis prepares (float references), and its end gives it its priority back
+(:meth:`SideJobs.foreground`, where permitted) to draw each figure the analysis sends while
+the run process writes ``can.log``, the time series and ``run.mcap`` on the other core.
 
 A job is a module-level function and its arguments (pickled over the child's stdin; the child
 is this package, started by this process, so nothing untrusted is unpickled). The function is
@@ -46,7 +49,8 @@ from hil.lifeline import child_env, pdeathsig_preexec
 __all__ = ["SideJobs", "SideResult", "function_ref", "main"]
 
 _LEN = struct.Struct(">I")
-#: the child's niceness increment (see :func:`main`)
+#: the child's niceness increment during a timeline where ``SCHED_IDLE`` is refused
+#: (:meth:`SideJobs.background`)
 NICE = 10
 #: modules the child imports before its first job (what the figure and DBC writers load)
 PRELOAD = ("matplotlib", "matplotlib.figure", "matplotlib.backends.backend_agg",
@@ -116,6 +120,7 @@ class SideJobs:
         self._cond = threading.Condition()
         self.ran_here = 0  #: jobs run in this process (no child, or it did not confirm them)
         self.gave_up = False  #: True once a job went unanswered for ``timeout_s``
+        self._lowered: str | None = None  # how background() lowered the child, until restored
         # a job's arguments (time series) exceed the pipe's buffer: a thread writes them, so
         # call() returns while the child still works on the previous job; another reads the
         # answers as they come
@@ -167,6 +172,44 @@ class SideJobs:
         except OSError:
             proc = None
         return cls(proc, timeout_s=timeout_s)
+
+    def background(self) -> None:
+        """Put the child at idle priority (``SCHED_IDLE``; where that is refused, nice
+        +:data:`NICE`): what a timeline calls first. In a multi-process lockstep run the rig's
+        processes keep both CPUs busy, and the child's jobs (the float references) must only
+        fill the gaps: at normal priority they slowed the CMG and OS4 timelines by 15-30 %
+        (2-vCPU EPYC, 2026-12-17). Lowering one's own child's priority is always allowed."""
+        proc = self._proc
+        if proc is None or proc.poll() is not None:
+            return
+        try:
+            os.sched_setscheduler(proc.pid, os.SCHED_IDLE, os.sched_param(0))
+            self._lowered = "idle"
+        except (AttributeError, OSError):
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, proc.pid,
+                               os.getpriority(os.PRIO_PROCESS, proc.pid) + NICE)
+                self._lowered = "nice"
+
+    def foreground(self) -> bool:
+        """The timeline has ended: give the child its normal priority back, so the figures are
+        drawn on a CPU of their own even on a machine with other work. Raising a priority
+        again needs ``CAP_SYS_NICE`` or a permitting ``RLIMIT_NICE``; where it is refused the
+        child stays low (it still gets the CPUs the ended rig left). Returns True when the
+        child runs at normal priority (or was never lowered)."""
+        proc, how = self._proc, self._lowered
+        if proc is None or how is None:
+            return True
+        try:
+            if how == "idle":
+                os.sched_setscheduler(proc.pid, os.SCHED_OTHER, os.sched_param(0))
+            else:
+                os.setpriority(os.PRIO_PROCESS, proc.pid,
+                               os.getpriority(os.PRIO_PROCESS, proc.pid) - NICE)
+        except (AttributeError, OSError):
+            return False
+        self._lowered = None
+        return True
 
     @property
     def pid(self) -> int | None:
@@ -289,29 +332,22 @@ def _read_exact(f: IO[bytes], n: int) -> bytes | None:
 
 
 def main() -> int:
-    """The child: wait for the first job, preload (the rig has started by then, so the import
-    does not compete with the rig's own processes starting), then run each job read from stdin
-    until end of input. As an idle-priority process (``SCHED_IDLE``; else nice +NICE): in a
-    multi-process lockstep run the rig's processes keep both CPUs busy during the timeline,
-    and this work must only fill the gaps (at normal priority it slowed the CMG and OS4
-    timelines by 15-30 %); after the timeline it has a CPU of its own."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
-        with contextlib.suppress(OSError):
-            os.nice(NICE)
+    """The child: import what the figure and DBC writers load (:data:`PRELOAD`) at once, then
+    run each job read from stdin until end of input.
+
+    It starts before the run loads its scenario, so the import (about 0.8 s of CPU on the
+    2-vCPU machine, 2026-12-17) fills the core the run's own imports and the rig's start leave
+    free instead of coming after the timeline. Its priority is the parent's business
+    (:meth:`SideJobs.background`, :meth:`SideJobs.foreground`): idle during a timeline."""
+    for mod in PRELOAD:
+        with contextlib.suppress(ImportError):  # the job that needs it reports it
+            importlib.import_module(mod)
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # a job's prints must not mix with the answers
-    preloaded = False
     while (head := _read_exact(stdin, _LEN.size)) is not None:
         body = _read_exact(stdin, _LEN.unpack(head)[0])
         if body is None:
             break
-        if not preloaded:
-            preloaded = True
-            for mod in PRELOAD:
-                with contextlib.suppress(ImportError):  # the job that needs it reports it
-                    importlib.import_module(mod)
         job, ref, args = pickle.loads(body)
         try:
             answer = (job, True, _resolve(ref)(*args))
