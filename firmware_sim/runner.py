@@ -66,6 +66,9 @@ FIRMWARES: dict[str, tuple[str, str]] = {
 }
 
 IDLE_STATUS_S = 2.0
+_IDLE_NS = int(IDLE_STATUS_S * 1e9)
+#: lockstep: the receive timeout of one pass of the loop (s): the watchdog's idle poll
+LOCKSTEP_POLL_S = 0.05
 #: how often ``hil mcu --stats`` rewrites its file while running (s)
 STATS_EVERY_S = 1.0
 #: SIM_STATUS.state of a paused plant (:class:`hil.plants.runner.SimState`)
@@ -184,6 +187,10 @@ class NodeRunner:
         #: True once the loop ended because the parent process died
         self.orphaned = False
         self._parent = ParentWatch()
+        # lockstep watchdog state (:meth:`start_lockstep`, :meth:`lockstep_poll`; monotonic ns)
+        self._timeout_ns = 0
+        self._last_plant = self._last_status = 0
+        self._was_armed = self._seen_plant = False
         codec = node.codec
         self._sim_status_id = codec.frame_id("SIM_STATUS", 0)
         self._sensor_ids = {codec.frame_id(name, node.node_id) for name in node.tick_frames}
@@ -278,45 +285,64 @@ class NodeRunner:
         on every idle poll, so a flood of frames cannot hold the failsafe off. The silence is
         counted from the last valid plant frame or from the ARM, whichever is later.
         """
-        node, bus = self.node, self.bus
+        self.start_lockstep()
+        recv = self.bus.recv
+        while not self.stopping():
+            self.lockstep_poll(recv(timeout=LOCKSTEP_POLL_S))
+        return self.stats
+
+    def stopping(self) -> bool:
+        """True once asked to stop (:meth:`stop`, a signal) or the parent process is gone."""
+        return self._stop or self._parent_lost()
+
+    def start_lockstep(self) -> None:
+        """Lockstep: the first NODE_STATUS, and the watchdog's clocks start now (monotonic).
+
+        The start of :meth:`run_lockstep`; a node host (:mod:`firmware_sim.host`) calls it,
+        then :meth:`lockstep_poll` for each frame and each idle poll, as the loop does.
+        """
+        node = self.node
         node.send_status()
         self.flush()
-        timeout_ns = int(self.plant_timeout_s * 1e9)
-        idle_ns = int(IDLE_STATUS_S * 1e9)
-        last_plant = time.monotonic_ns()
-        last_status = last_plant
-        was_armed = node.state == NodeState.ARMED
-        seen_plant = False
-        while not self._stop and not self._parent_lost():
-            msg = bus.recv(timeout=0.05)
-            now = time.monotonic_ns()
-            if msg is not None:
-                if msg.arbitration_id == self._sim_status_id:
-                    if self._plant_paused(msg):
-                        last_plant = now
-                        seen_plant = True
-                elif self.take_lockstep(msg):
-                    last_plant = now  # a valid tick frame: the plant is alive
-                    last_status = now
-                    seen_plant = True
-            armed = node.state == NodeState.ARMED
-            if armed and not was_armed:
-                last_plant = max(last_plant, now)  # the watchdog starts at the ARM
-            was_armed = armed
-            silent = now - last_plant
-            if armed and silent > timeout_ns:
-                log.warning("node %d: no valid plant frame for %.2f s: failsafe", node.node_id,
-                            silent / 1e9)
-                node.enter_fault(Fault.PLANT_LOST)
-            # no plant yet: a slow heartbeat for discovery. Once the plant has been seen, the
-            # node speaks only on the plant's ticks (and its failsafe): a wall-clock heartbeat
-            # during a load stall would put a frame in the run's log that another run lacks
-            if not seen_plant and now - last_status > idle_ns and silent > idle_ns:
-                node.send_status()
-                last_status = now
-            self.flush()
-            self._maybe_stats(now)
-        return self.stats
+        self._timeout_ns = int(self.plant_timeout_s * 1e9)
+        now = time.monotonic_ns()
+        self._last_plant = self._last_status = now
+        self._was_armed = node.state == NodeState.ARMED
+        self._seen_plant = False
+
+    def lockstep_poll(self, msg: can.Message | None) -> None:
+        """One pass of :meth:`run_lockstep`'s loop: ``msg`` is the frame received (None: the
+        receive timed out after :data:`LOCKSTEP_POLL_S`). Takes the frame (the plant's
+        liveness, a tick), then the plant-lost watchdog, the idle heartbeat before the plant
+        was seen, the node's queued frames out and the stats callback."""
+        node = self.node
+        now = time.monotonic_ns()
+        if msg is not None:
+            if msg.arbitration_id == self._sim_status_id:
+                if self._plant_paused(msg):
+                    self._last_plant = now
+                    self._seen_plant = True
+            elif self.take_lockstep(msg):
+                self._last_plant = now  # a valid tick frame: the plant is alive
+                self._last_status = now
+                self._seen_plant = True
+        armed = node.state == NodeState.ARMED
+        if armed and not self._was_armed:
+            self._last_plant = max(self._last_plant, now)  # the watchdog starts at the ARM
+        self._was_armed = armed
+        silent = now - self._last_plant
+        if armed and silent > self._timeout_ns:
+            log.warning("node %d: no valid plant frame for %.2f s: failsafe", node.node_id,
+                        silent / 1e9)
+            node.enter_fault(Fault.PLANT_LOST)
+        # no plant yet: a slow heartbeat for discovery. Once the plant has been seen, the
+        # node speaks only on the plant's ticks (and its failsafe): a wall-clock heartbeat
+        # during a load stall would put a frame in the run's log that another run lacks
+        if not self._seen_plant and now - self._last_status > _IDLE_NS and silent > _IDLE_NS:
+            node.send_status()
+            self._last_status = now
+        self.flush()
+        self._maybe_stats(now)
 
     def _plant_paused(self, msg: can.Message) -> bool:
         """True for a well-formed SIM_STATUS with state PAUSED (a malformed one is counted)."""

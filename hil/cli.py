@@ -12,7 +12,6 @@ import argparse
 import contextlib
 import importlib
 import importlib.metadata
-import json
 import logging
 import os
 import signal
@@ -30,6 +29,7 @@ from hil.cliargs import (
     check_out_dir,
     check_process_bus,
     gcs_master,
+    json_object,
     path_arg,
 )
 from hil.errors import ConfigError, HilError
@@ -141,6 +141,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    "env HIL_MAVLINK")
     p.add_argument("--pin", help="lockstep CPU placement: auto (plant and MCUs share the last "
                    "CPU, everything else the others), off, or a CPU number; env HIL_PIN")
+    p.add_argument("--hosts", help="lockstep: off (one process per node), N (the nodes in N "
+                   "host processes) or node groups like 1+2+3,4+5; env HIL_HOSTS")
     _add_param_encoding(p)
     p.add_argument("--inprocess", action="store_true",
                    help="lockstep in this one process: the same plant, firmware and gateway "
@@ -157,7 +159,8 @@ def _cmd_run(a: argparse.Namespace) -> int:
     stage = _stage_printer(a.quiet)
     sc = load_scenario(a.scenario)
     settings = resolve_settings(sc, cli={"mode": a.mode, "bus": a.bus, "mavlink": a.mavlink,
-                                         "pin": a.pin, "param_encoding": a.param_encoding})
+                                         "pin": a.pin, "param_encoding": a.param_encoding,
+                                         "hosts": a.hosts})
     if a.inprocess:
         from hil.rig.inprocess import check_inprocess
 
@@ -352,7 +355,7 @@ def _cmd_plant(a: argparse.Namespace) -> int:
     from hil.plants.runner import main_plant
 
     check_process_bus(a.bus)
-    params = _json_object(a.params, "--params")
+    params = json_object(a.params, "--params")
     _file_arg(a.record, "--record")
     _file_arg(a.latency_log, "--latency-log")
     model = make_plant(a.model, params)
@@ -403,7 +406,7 @@ def _cmd_mcu(a: argparse.Namespace) -> int:
     if not 0 <= a.spin_margin_us <= 100_000:
         raise ConfigError(f"--spin-margin-us must be 0..100000, got {a.spin_margin_us}")
     check_process_bus(a.bus)
-    options = _json_object(a.options, "--options")
+    options = json_object(a.options, "--options")
     _file_arg(a.stats, "--stats")
     if a.store is not None:
         _file_arg(a.store, "--store")
@@ -415,23 +418,39 @@ def _cmd_mcu(a: argparse.Namespace) -> int:
                      spin_margin_us=a.spin_margin_us, fifo=a.fifo, cpu=a.cpu)
 
 
-def _json_object(text: str, option: str) -> dict[str, object]:
-    """A JSON object from the command line (finite numbers only, bounded size)."""
-    if len(text) > 64 * 1024:
-        raise ConfigError(f"{option}: longer than 65536 characters")
+def _add_mcu_host(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("mcu-host", help="run several lockstep MCU nodes in one process",
+                       description="Each node is what its own 'hil mcu --lockstep' is (its own "
+                       "firmware object, bus connection and frames), served by one loop.")
+    p.add_argument("--node", action="append", required=True, metavar="FIRMWARE:ID",
+                   help="a hosted node (repeatable), e.g. motor_module:1")
+    p.add_argument("--bus", required=True, help="bus connection string each node opens")
+    p.add_argument("--rate", type=_RATE, default=1000.0, help="tick rate, Hz (default 1000)")
+    p.add_argument("--store-dir", type=path_arg, help="parameter stores: eeprom_node<ID>.json")
+    p.add_argument("--options", action="append", default=[], metavar="ID=JSON",
+                   help="firmware options of node ID (repeatable)")
+    p.add_argument("--plant-timeout", type=_TIMEOUT, default=1.0,
+                   help="wall seconds without plant frames before the failsafe (default 1)")
+    p.add_argument("--stats", type=path_arg, help="the nodes' counters (JSON), every 1 s")
+    p.set_defaults(func=_cmd_mcu_host)
 
-    def no_constant(name: str) -> float:
-        raise ConfigError(f"{option}: {name} is not a number JSON allows")
 
-    try:
-        value = json.loads(text, parse_constant=no_constant)
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{option}: not JSON: {exc}") from None
-    except RecursionError:
-        raise ConfigError(f"{option}: nested too deeply") from None
-    if not isinstance(value, dict):
-        raise ConfigError(f"{option} must be a JSON object")
-    return value
+def _cmd_mcu_host(a: argparse.Namespace) -> int:
+    from firmware_sim.host import main_host, parse_host_nodes
+
+    check_process_bus(a.bus)
+    if a.store_dir is not None:
+        check_out_dir(a.store_dir, option="--store-dir")
+    _file_arg(a.stats, "--stats")
+    options = {}
+    for text in a.options:
+        nid, sep, body = text.partition("=")
+        if not sep or not nid.strip().isdigit():
+            raise ConfigError(f"--options {text[:40]!r}: must be ID=JSON")
+        options[int(nid)] = json_object(body, f"--options {nid}")
+    specs = parse_host_nodes(a.node, options, a.store_dir)
+    return main_host(specs, a.bus, period_s=1.0 / a.rate, plant_timeout_s=a.plant_timeout,
+                     stats_path=a.stats)
 
 
 def _add_gateway(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -492,7 +511,7 @@ def _cmd_gateway(a: argparse.Namespace) -> int:
                         system=a.system, stats=a.stats, param_defs=a.param_defs)
 
 
-CORE_COMMANDS = frozenset({"run", "up", "bus", "plant", "mcu", "gateway"})
+CORE_COMMANDS = frozenset({"run", "up", "bus", "plant", "mcu", "mcu-host", "gateway"})
 
 
 def build_parser(*, skip_providers: bool = False) -> argparse.ArgumentParser:
@@ -505,13 +524,14 @@ def build_parser(*, skip_providers: bool = False) -> argparse.ArgumentParser:
                      "(CAN, MAVLink, fixed-point MCU loops)",
                      epilog="Exit status: 0 ok, 1 a check failed, 2 bad input, 3 the rig "
                      "failed. Environment: HIL_BUS, HIL_MAVLINK, HIL_MODE, HIL_PIN, "
-                     "HIL_PARAM_ENCODING (below the command line, above the scenario). "
+                     "HIL_PARAM_ENCODING, HIL_HOSTS (below the command line, above the scenario). "
                      "'hil COMMAND --help' for more.")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     parser.add_argument("-V", "--version", action="version", version=f"hil {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
                                 title="commands")
-    for add in (_add_run, _add_up, _add_bus, _add_plant, _add_mcu, _add_gateway):
+    for add in (_add_run, _add_up, _add_bus, _add_plant, _add_mcu, _add_mcu_host,
+                _add_gateway):
         add(sub)
     for module in () if skip_providers else _PROVIDERS:
         try:
@@ -562,7 +582,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 #: and ~0.1-0.2 s of each rig process's stop (2-vCPU AMD EPYC, 2026-12-17), with nothing left
 #: to do: every file, bus, child process and thread of these commands is closed (``finally``)
 #: before their ``main`` returns
-FAST_EXIT = frozenset({"run", "mcu", "plant", "gateway"})
+FAST_EXIT = frozenset({"run", "mcu", "mcu-host", "plant", "gateway"})
 
 
 def console_main() -> None:

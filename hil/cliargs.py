@@ -25,6 +25,7 @@ import argparse
 import contextlib
 import errno
 import ipaddress
+import json
 import math
 import os
 import re
@@ -45,6 +46,7 @@ __all__ = [
     "check_out_dir",
     "check_process_bus",
     "gcs_master",
+    "json_object",
     "parse_endpoint",
     "path_arg",
 ]
@@ -326,3 +328,25 @@ def bounded(lo: float, hi: float, unit: str = "", *, integer: bool = False,
 
     parse.__name__ = "integer" if integer else "number"
     return parse
+
+
+def json_object(text: str, option: str) -> dict[str, object]:
+    """A JSON object from the command line (finite numbers only, bounded size).
+
+    :raises ConfigError: not JSON, not an object, a non-finite number, too long or deep.
+    """
+    if len(text) > 64 * 1024:
+        raise ConfigError(f"{option}: longer than 65536 characters")
+
+    def no_constant(name: str) -> float:
+        raise ConfigError(f"{option}: {name} is not a number JSON allows")
+
+    try:
+        value = json.loads(text, parse_constant=no_constant)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{option}: not JSON: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{option}: nested too deeply") from None
+    if not isinstance(value, dict):
+        raise ConfigError(f"{option} must be a JSON object")
+    return value

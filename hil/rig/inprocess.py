@@ -84,6 +84,9 @@ def check_inprocess(sc: Scenario, settings: RunSettings) -> None:
     if settings.mode != "lockstep":
         raise ConfigError(f"--inprocess runs lockstep only (mode {settings.mode} from "
                           f"{settings.sources.get('mode', 'default')})")
+    if settings.hosts != "off":
+        raise ConfigError(f"--inprocess has every node in this one process: hosts must be off "
+                          f"(hosts {settings.hosts} from {settings.sources.get('hosts')})")
     for s in sc.timeline:
         if s.action not in GCS_ACTIONS:
             raise ConfigError(f"{sc.path}:{s.line}: {s.action}: needs processes; "

@@ -43,6 +43,7 @@ from hil.rig.finish import (
     write_run_inputs,
 )
 from hil.rig.gcs import LOCKSTEP_PATIENCE, GroundStation
+from hil.rig.hosting import HOST_ROLE, host_groups, node_role, placement_dict, start_hosts
 from hil.rig.outputs import LoggedFrame, write_param_defs, write_timebase
 from hil.rig.placement import CpuPlan, plan_cpus
 from hil.rig.procs import ProcessGroup, start_timeout_s
@@ -216,6 +217,7 @@ class Rig:
         self.procs = ProcessGroup()
         self.relay: RelayProcess | HubProcess | MeshChannel | None = None
         self.placement = CpuPlan()
+        self.hosts: tuple[tuple[int, ...], ...] = ()  # node hosts' node IDs (hil.rig.hosting)
         self._saved_affinity: set[int] | None = None
         self.bus_conn = ""
         self.gateway_conn = ""
@@ -278,7 +280,12 @@ class Rig:
                                            *mode, "--record", str(out / "plant.csv")],
                                  out / "plant.log")
         self._place_chain(plant.pid)
+        self.hosts = host_groups(self.settings.hosts, [n.id for n in sc.nodes])
+        for pid in start_hosts(self.procs, sc, self.hosts, bus, out):  # several nodes each
+            self._place_chain(pid)
         for n in sc.nodes:
+            if node_role(self.hosts, n.id) != f"mcu{n.id}":
+                continue
             # lockstep: the plant-lost watchdog is wall-clock; 5 s rides out load stalls
             stats = ["--plant-timeout", repr(sc.plant_timeout_s)] if self.lockstep else [
                 "--stats", str(out / f"mcu{n.id}_pacing.json"),
@@ -311,12 +318,15 @@ class Rig:
                                    out / "gateway.log")
         if gateway.pid is not None:
             self.placement.place_rest(gateway.pid)
-        say(f"started plant, {len(sc.nodes)} node(s) and gateway; waiting for them")
+        where = "".join(f"; {HOST_ROLE.format(k)} hosts node(s) {', '.join(map(str, g))}"
+                        for k, g in enumerate(self.hosts, 1))
+        say(f"started plant, {len(sc.nodes)} node(s) and gateway{where}; waiting for them")
         self.procs.wait_output("plant", "plant ")
         say(f"plant up ({sc.plant_model})")
         for n in sc.nodes:
-            self.procs.wait_output(f"mcu{n.id}", "mcu ")
-            say(f"node {n.id} up ({n.firmware})")
+            role = node_role(self.hosts, n.id)
+            self.procs.wait_output(role, f"mcu {n.firmware} node {n.id} on ")
+            say(f"node {n.id} up ({n.firmware}, process {role})")
         self.procs.wait_output("gateway", "gateway:")
         say(f"gateway up (MAVLink {mav})")
         if with_gcs:
@@ -535,6 +545,8 @@ def run_scenario(
     try:
         results["bus"] = rig.bus_conn
         results["cpu_placement"] = rig.placement.as_dict()
+        results["node_placement"] = placement_dict(settings.hosts, rig.hosts,
+                                                   [n.id for n in sc.nodes])
         results["mavlink"] = rig.gateway_conn
         assert rig.logger is not None and rig.gcs is not None
         results["params"] = rig.gcs.fetch_params()

@@ -5,8 +5,8 @@ ground-station actions and the pass/fail checks. See ``rigs/os4/scenarios/os4_mo
 
 Run settings are resolved by :func:`resolve_settings` with one precedence:
 command line > environment (``HIL_BUS``, ``HIL_MAVLINK``, ``HIL_MODE``, ``HIL_PIN``,
-``HIL_PARAM_ENCODING``) > scenario > defaults. The gateway's own settings sit in the scenario's
-``gateway:`` mapping (``gateway: {param_encoding: bytewise}``).
+``HIL_PARAM_ENCODING``, ``HIL_HOSTS``) > scenario > defaults. The gateway's own settings sit
+in the scenario's ``gateway:`` mapping (``gateway: {param_encoding: bytewise}``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib.resources.abc import Traversable
 from pathlib import Path
@@ -26,6 +26,7 @@ import yaml
 from hil.analysis import checks_for
 from hil.errors import ConfigError
 from hil.registry import rig_yaml
+from hil.rig.hosting import check_hosted, host_groups, parse_hosts
 from hil.rig.placement import parse_pin
 from hil.rig.schema import (
     ACTION_ARGS,
@@ -186,6 +187,7 @@ class Scenario:
     plant_timeout_s: float = 5.0
     pin: str = ""  # CPU placement (hil.rig.placement); "" = not set in the scenario
     param_encoding: str = ""  # gateway.param_encoding; "" = not set in the scenario
+    hosts: str = ""  # node hosts (hil.rig.hosting); "" = not set in the scenario
 
     @property
     def period_s(self) -> float:
@@ -376,7 +378,8 @@ def load_scenario(ref: str | Path) -> Scenario:
         mode=mode,
         bus=_field(ctx, doc, T["bus"], ""),
         mavlink=_field(ctx, doc, T["mavlink"], ""),
-        pin=_pin(ctx, doc),
+        pin=_setting(ctx, doc, "pin", parse_pin),
+        hosts=_setting(ctx, doc, "hosts", lambda v: parse_hosts(v, [n.id for n in nodes])),
         plant_model=plant_model,
         plant_params=_plain(plant_params),
         nodes=tuple(nodes),
@@ -497,14 +500,15 @@ def _gateway(ctx: _Ctx, doc: _Map) -> str:
     return str(_field(ctx, gw, GATEWAY_FIELDS["param_encoding"], "gateway.", default=""))
 
 
-def _pin(ctx: _Ctx, doc: _Map) -> str:
-    if "pin" not in doc:
+def _setting(ctx: _Ctx, doc: _Map, key: str, check: Callable[[str], str]) -> str:
+    """A run setting's scenario value, checked and normalized ("" when not set)."""
+    if key not in doc:
         return ""
-    v = _field(ctx, doc, TOP_FIELDS["pin"], "")
+    v = _field(ctx, doc, TOP_FIELDS[key], "")
     try:
-        return parse_pin(str(v))
+        return check(str(v))
     except ConfigError as exc:
-        raise ctx.err(doc.lines["pin"], "pin", str(exc)) from None
+        raise ctx.err(doc.lines[key], key, str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -517,6 +521,7 @@ class RunSettings:
     sources: Mapping[str, str]
     pin: str = "auto"  # CPU placement of the lockstep chain (hil.rig.placement)
     param_encoding: str = "c_cast"  # the gateway's integer parameters (PARAM_ENCODINGS)
+    hosts: str = "off"  # which nodes share a host process (hil.rig.hosting)
 
 
 def resolve_settings(
@@ -526,17 +531,18 @@ def resolve_settings(
     env: Mapping[str, str] | None = None,
     defaults: Mapping[str, str] | None = None,
 ) -> RunSettings:
-    """CLI > environment > scenario > defaults, for ``mode``, ``bus``, ``mavlink``, ``pin``
-    and ``param_encoding`` (environment ``HIL_<KEY>``, e.g. ``HIL_PARAM_ENCODING``).
+    """CLI > environment > scenario > defaults, for ``mode``, ``bus``, ``mavlink``, ``pin``,
+    ``param_encoding`` and ``hosts`` (environment ``HIL_<KEY>``, e.g. ``HIL_PARAM_ENCODING``).
 
     :param defaults: a command's own defaults (``hil up`` listens on 14550); a scenario value
         ``auto`` means "the default" and so does not override them.
     """
     env = os.environ if env is None else env
     defaults = {"mode": "lockstep", "bus": "auto", "mavlink": "auto", "pin": "auto",
-                "param_encoding": "c_cast", **(defaults or {})}
+                "param_encoding": "c_cast", "hosts": "off", **(defaults or {})}
     from_scenario = {"mode": scenario.mode, "bus": scenario.bus, "mavlink": scenario.mavlink,
-                     "pin": scenario.pin, "param_encoding": scenario.param_encoding}
+                     "pin": scenario.pin, "param_encoding": scenario.param_encoding,
+                     "hosts": scenario.hosts}
     out: dict[str, str] = {}
     sources: dict[str, str] = {}
     for key in defaults:
@@ -558,8 +564,15 @@ def resolve_settings(
         pin = parse_pin(out["pin"])
     except ConfigError as exc:
         raise ConfigError(f"pin ({sources['pin']}): {exc}") from None
+    ids = [n.id for n in scenario.nodes]
+    try:
+        hosts = parse_hosts(out["hosts"], ids)
+        check_hosted(host_groups(hosts, ids), mode=out["mode"], timeline=scenario.timeline,
+                     where=str(scenario.path))
+    except ConfigError as exc:
+        raise ConfigError(f"hosts ({sources['hosts']}): {exc}") from None
     return RunSettings(out["mode"], out["bus"], out["mavlink"], sources, pin,
-                       out["param_encoding"])
+                       out["param_encoding"], hosts)
 
 
 def check_models(sc: Scenario) -> None:

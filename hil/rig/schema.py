@@ -127,6 +127,10 @@ TOP_FIELDS: Mapping[str, Field] = dict([
        cli="--mavlink"),
     _f("pin", "str|int", "Lockstep CPU placement: `auto` (plant and MCUs share the last CPU), "
        "`off`, or a CPU number.", default="auto", env="HIL_PIN", cli="--pin"),
+    _f("hosts", "str|int", "Lockstep node placement: `off` (one process per node), `N` (the "
+       "nodes in N host processes, in order) or groups of node IDs (`1+2+3,4+5`: each group "
+       "in one process, the other nodes alone); see `hil.rig.hosting`.", default="off",
+       env="HIL_HOSTS", cli="--hosts"),
     _f("plant_timeout_s", "float", "Lockstep: wall seconds of plant silence after which the "
        "nodes fail safe (outputs to their safe value, FAULT on the bus).", unit="s",
        default=5.0, lo=0.05, hi=600.0),
