@@ -8,6 +8,11 @@ For each scenario and each repeat, two commands as a user types them, each in it
     per node, gateway, the orchestrator.
 ``inproc``
     ``--inprocess``: everything in that one process.
+``hosted`` (with ``--hosts VALUE``, e.g. ``--hosts 1``)
+    as ``multi``, with ``--hosts VALUE``: the nodes in node-host processes (``hil mcu-host``,
+    :mod:`firmware_sim.host`) instead of one ``hil mcu`` each; ``hosted_speedup`` = multi
+    timeline wall / hosted timeline wall of the same repeat, ``hosted_efficiency`` = hosted
+    rate / inproc rate, ``hosted_identical`` its comparison with the in-process run.
 
 Measured per run: ``total_wall_s`` (command start to exit, monotonic), ``timeline_wall_s``
 (``metrics.json`` ``run.wall_s``: the timeline, start-up and report excluded), ``rate`` =
@@ -15,8 +20,10 @@ simulated s / timeline wall s, ``cpu_s`` (user + system CPU of the command and e
 it started, ``resource.getrusage(RUSAGE_CHILDREN)``), and per process (``/proc`` polled every
 50 ms by PID): ``start_to_ready_s`` (the process's start time from ``/proc/PID/stat`` to the
 stage line ``hil run`` prints when it saw that process ready, both on CLOCK_BOOTTIME; an
-upper bound, the orchestrator notices the processes in order) and ``peak_rss_mb``
-(``VmHWM``, MB = 10^6 bytes). ``efficiency`` = multi rate / inproc rate of the same repeat.
+upper bound, the orchestrator notices the processes in order), ``peak_rss_mb``
+(``VmHWM``, MB = 10^6 bytes) and ``cpu_s`` (user + system, the last poll before it ended:
+start-up included; a host's role is ``mcu-host N+M...``). ``efficiency`` = multi rate /
+inproc rate of the same repeat.
 ``identical``: ``timeseries.csv`` and ``plant.csv`` byte-identical, ``can.log`` identical
 (single node) or identical per step and node ID (:func:`hil.rig.inprocess.compare_runs`).
 
@@ -28,6 +35,7 @@ Usage::
 
     python benchmarks/bench_scenarios.py [--repeat 3] [--scenarios a,b] [--profile]
         [--out scenarios.json] [--port P] [--channel-prefix NAME] [--baseline DIR]
+        [--hosts 1]
 
 ``--baseline DIR`` (a checkout of another commit) runs both modes with that tree too, in each
 repeat right before this tree's, and reports both trees' medians.
@@ -62,6 +70,8 @@ from hil.bench.report import cpu_model, emit_json, source_trees
 
 ROOT = Path(__file__).resolve().parent.parent
 PORT0 = 46680  # default first UDP port (--port): the runs use PORT .. PORT + 5
+#: the modes of one repeat, in the order they run (``hosted`` only with ``--hosts``)
+MODES = ("multi", "hosted", "inproc")
 
 
 
@@ -91,6 +101,9 @@ def _role(pid: int) -> str:
         return "hil run"
     if "hil.rig.sidejobs" in words:
         return "side jobs"
+    if "mcu-host" in words:
+        return "mcu-host " + "+".join(words[i + 1].rpartition(":")[2]
+                                      for i, w in enumerate(words[:-1]) if w == "--node")
     for i, w in enumerate(words):
         if w == "mcu" and "--node" in words:
             return f"node{words[words.index('--node') + 1]}"
@@ -118,6 +131,12 @@ class ProcWatch:
             except OSError:
                 return
             rec = self.procs[pid] = {"start_boot_s": int(fields[19]) / self._tick}
+        else:
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                return
+        rec["cpu_s"] = (int(fields[11]) + int(fields[12])) / self._tick  # utime + stime
         # again at every sample: a child seen between fork and exec still has its parent's
         # command line
         rec["role"] = _role(pid) or rec.get("role", "")
@@ -157,19 +176,22 @@ def _ready_role(text: str) -> str | None:
 
 
 def run_once(name: str, mode: str, out: Path, port: int, tree: Path = ROOT,
-             prefix: str = "inp_b") -> dict[str, Any]:
-    """One ``hil run`` in ``mode`` (multi | inproc) with the code of ``tree``; its figures
-    (see the module doc). ``prefix`` starts the hilmesh channel's name."""
+             prefix: str = "inp_b", hosts: str = "1") -> dict[str, Any]:
+    """One ``hil run`` in ``mode`` (multi | hosted | inproc) with the code of ``tree``; its
+    figures (see the module doc). ``prefix`` starts the hilmesh channel's name; ``hosts`` is
+    the hosted mode's ``--hosts``."""
     # not -q: the stage lines on stderr are the ready stamps (stdout, a few lines, is read
     # at the end)
     cmd = [sys.executable, "-m", "hil.cli", "run", name, "--out", str(out), "--mavlink",
            f"udpin:127.0.0.1:{port}"]
     channel = None
-    if mode == "multi":
+    if mode in ("multi", "hosted"):
         from hil.bus.mesh import MeshChannel
 
         channel = MeshChannel(f"{prefix}_{name}_{os.getpid()}_{port}").start()
         cmd += ["--lockstep", "--bus", channel.conn]
+        if mode == "hosted":
+            cmd += ["--hosts", hosts]
     else:
         cmd += ["--inprocess"]
     env = {**os.environ, "PYTHONPATH": str(tree)}
@@ -211,7 +233,8 @@ def run_once(name: str, mode: str, out: Path, port: int, tree: Path = ROOT,
         role = rec["role"]
         if not role or role.endswith("python"):
             continue
-        ent: dict[str, Any] = {"peak_rss_mb": round(rec.get("peak_rss_mb", 0.0), 1)}
+        ent: dict[str, Any] = {"peak_rss_mb": round(rec.get("peak_rss_mb", 0.0), 1),
+                               "cpu_s": round(rec.get("cpu_s", 0.0), 2)}
         if role in ready:
             ent["start_to_ready_s"] = round(ready[role] - rec["start_boot_s"], 3)
         procs[role] = ent
@@ -288,12 +311,12 @@ def _median(xs: list[float]) -> float | None:
 def summarize(name: str, sim_s: float, reps: list[dict[str, Any]]) -> dict[str, Any]:
     """Medians over the repeats of one scenario."""
     out: dict[str, Any] = {"simulated_s": sim_s}
-    for mode in ("multi", "inproc"):
+    for mode in [m for m in MODES if any(m in r for r in reps)]:
         ok = [r[mode] for r in reps if "timeline_wall_s" in r[mode]]
         roles: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
         for r in ok:
             for role, p in r["processes"].items():
-                for k in ("peak_rss_mb", "start_to_ready_s"):
+                for k in ("peak_rss_mb", "start_to_ready_s", "cpu_s"):
                     if k in p:
                         roles[role][k].append(p[k])
         out[mode] = {
@@ -314,6 +337,10 @@ def summarize(name: str, sim_s: float, reps: list[dict[str, Any]]) -> dict[str, 
     effs = [r["efficiency"] for r in reps if r.get("efficiency") is not None]
     out["efficiency"] = _median(effs)
     out["identical"] = [r.get("identical") for r in reps]
+    if any("hosted" in r for r in reps):
+        for key in ("hosted_speedup", "hosted_efficiency"):
+            out[key] = _median([r[key] for r in reps if r.get(key) is not None])
+        out["hosted_identical"] = [r.get("hosted_identical") for r in reps]
     return out
 
 
@@ -330,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", type=Path,
                     help="a baseline source tree: each repeat also runs both modes with it "
                     "(alternating); its medians under 'baseline' beside this tree's")
+    ap.add_argument("--hosts", help="also run each scenario with hil run --hosts HOSTS "
+                    "(mode 'hosted', this tree only), e.g. 1: every node in one host process")
     ap.add_argument("--channel-prefix", default="inp_b",
                     help="start of the hilmesh channel names (default inp_b)")
     a = ap.parse_args(argv)
@@ -348,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
         # set (as on the CI machines): no __pycache__ is written, so every process compiles
         # the project's modules from source at each start (about 0.1-0.2 s each)
         "pythondontwritebytecode": bool(os.environ.get("PYTHONDONTWRITEBYTECODE")),
-        "repeat": a.repeat, "scenarios": {},
+        "repeat": a.repeat, "hosts": a.hosts, "scenarios": {},
         "trees": {k: str(v) for k, v in trees.items()},
     }
     tmp = Path(tempfile.mkdtemp(prefix="inp_bench_"))
@@ -359,9 +388,11 @@ def main(argv: list[str] | None = None) -> int:
             for i in range(a.repeat):
                 for label, tree in trees.items():
                     rep: dict[str, Any] = {}
-                    for j, mode in enumerate(("multi", "inproc")):
+                    modes = MODES if a.hosts and label == "this" else ("multi", "inproc")
+                    for j, mode in enumerate(modes):
                         rep[mode] = run_once(name, mode, tmp / f"{name}_{i}_{mode}",
-                                             a.port + j, tree, a.channel_prefix)
+                                             a.port + j, tree, a.channel_prefix,
+                                             a.hosts or "1")
                         print(f"{name} #{i} {label} {mode}: {json.dumps(rep[mode])}",
                               file=sys.stderr, flush=True)
                     m, p = rep["multi"], rep["inproc"]
@@ -369,8 +400,15 @@ def main(argv: list[str] | None = None) -> int:
                         rep["efficiency"] = p["timeline_wall_s"] / m["timeline_wall_s"]
                         rep["identical"] = compare_runs(tmp / f"{name}_{i}_multi",
                                                         tmp / f"{name}_{i}_inproc")
+                    h = rep.get("hosted", {})
+                    if "timeline_wall_s" in h and "timeline_wall_s" in m:
+                        rep["hosted_speedup"] = m["timeline_wall_s"] / h["timeline_wall_s"]
+                    if "timeline_wall_s" in h and "timeline_wall_s" in p:
+                        rep["hosted_efficiency"] = p["timeline_wall_s"] / h["timeline_wall_s"]
+                        rep["hosted_identical"] = compare_runs(tmp / f"{name}_{i}_hosted",
+                                                               tmp / f"{name}_{i}_inproc")
                     reps[label].append(rep)
-                    for mode in ("multi", "inproc"):
+                    for mode in modes:
                         shutil.rmtree(tmp / f"{name}_{i}_{mode}", ignore_errors=True)
             if a.baseline is None:
                 doc["scenarios"][name] = summarize(name, sc.duration_s, reps["this"])
