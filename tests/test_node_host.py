@@ -85,6 +85,8 @@ def test_hosts_setting_precedence_and_refusals() -> None:
         resolve_settings(faulting, cli={"hosts": "2"}, env={})
     with pytest.raises(ConfigError, match="--inprocess has every node"):
         check_inprocess(sc, resolve_settings(sc, cli={"hosts": "1"}, env={}))
+    # a scenario's hosts: places its processes (as pin:); in-process it is moot, not refused
+    check_inprocess(sc, resolve_settings(dataclasses.replace(sc, hosts="1"), cli={}, env={}))
 
 
 def _hil(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:

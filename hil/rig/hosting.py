@@ -17,6 +17,9 @@ a host:
 What cannot work hosted is refused (:func:`check_hosted`): real-time mode (a host is
 lockstep only), and a timeline ``kill`` or ``expect_fault`` of a hosted node (a SIGKILL of its
 process would take the host's other nodes along).
+``hil run --inprocess`` refuses hosts asked for on the command line or in the environment
+(:func:`hil.rig.inprocess.check_inprocess`); a scenario's ``hosts:`` is moot there, as its
+``pin:`` is.
 
 Hosts are named ``mcuhost1``, ``mcuhost2``...: the processes' roles (their logs
 ``mcuhost<K>.log``), stopped with the nodes before the plant (``hil.rig.orchestrator``).

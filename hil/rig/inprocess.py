@@ -79,12 +79,15 @@ GC_EVERY_STEPS = 5000
 def check_inprocess(sc: Scenario, settings: RunSettings) -> None:
     """Refuse what the in-process mode cannot run.
 
-    :raises ConfigError: real-time mode, or a timeline action that needs processes.
+    :raises ConfigError: real-time mode, a timeline action that needs processes, or node
+        hosts asked for on the command line or in the environment.
     """
     if settings.mode != "lockstep":
         raise ConfigError(f"--inprocess runs lockstep only (mode {settings.mode} from "
                           f"{settings.sources.get('mode', 'default')})")
-    if settings.hosts != "off":
+    # a scenario's hosts: is the placement of its processes (as pin:), moot here; asked for
+    # on the command line or in the environment with --inprocess, it is a contradiction
+    if settings.hosts != "off" and settings.sources.get("hosts") != "scenario":
         raise ConfigError(f"--inprocess has every node in this one process: hosts must be off "
                           f"(hosts {settings.hosts} from {settings.sources.get('hosts')})")
     for s in sc.timeline:

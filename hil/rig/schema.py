@@ -135,7 +135,8 @@ TOP_FIELDS: Mapping[str, Field] = dict([
        "nodes fail safe (outputs to their safe value, FAULT on the bus).", unit="s",
        default=5.0, lo=0.05, hi=600.0),
     _f("plant", "mapping", "The plant process: `model` and `params` (below)."),
-    _f("nodes", "list", "The MCU nodes, one process each (below); at least one."),
+    _f("nodes", "list", "The MCU nodes, one process each unless `hosts` says otherwise (below); at "
+       "least one."),
     _f("timeline", "list", "Ground-station actions at simulated times, in time order (below).",
        default=[]),
     _f("gateway", "mapping", "Options of the gateway process (below).", default={}),
