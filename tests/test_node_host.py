@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import secrets
 import signal
@@ -199,7 +200,8 @@ def test_sigterm_of_a_real_host_stops_every_node_safe(tmp_path: Path) -> None:
         with open(log, "wb") as out:
             proc = subprocess.Popen(
                 [sys.executable, "-m", "hil.cli", "mcu-host", "--bus", channel.conn,
-                 "--store-dir", str(tmp_path), *[a for n in nodes for a in ("--node", n)]],
+                 "--store-dir", str(tmp_path), "--stats", str(tmp_path / "stats.json"),
+                 *[a for n in nodes for a in ("--node", n)]],
                 cwd=ROOT, stdout=out, stderr=subprocess.STDOUT,
                 env={**os.environ, "PYTHONPATH": str(ROOT)})
         try:
@@ -225,6 +227,9 @@ def test_sigterm_of_a_real_host_stops_every_node_safe(tmp_path: Path) -> None:
         for nid in (1, 2):
             pwm = watch.frames("MOTOR_PWM", nid, after_ns=t_stop)
             assert pwm and pwm[-1].frame["duty"] == 0
+        stats = json.loads((tmp_path / "stats.json").read_text())
+        assert stats["final"] is True and sorted(stats["nodes"]) == ["1", "2", "5"]
+        assert all(n["state"] == int(NodeState.FAULT) for n in stats["nodes"].values())
     finally:
         watch.close()
         channel.close()
