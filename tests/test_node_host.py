@@ -257,7 +257,7 @@ def test_a_hosted_run_is_the_inprocess_run(tmp_path: Path) -> None:
         "mcuhost1": 0, "mcuhost2": 0, "mcu6": 0}
     assert any("mcuhost1 hosts node(s) 1, 2, 3; mcuhost2 hosts node(s) 4, 5" in s
                for s in stages), stages
-    assert "node 5 up (os4_imu, process mcuhost2)" in stages
+    assert "node 5 up (os4_imu, in mcuhost2)" in stages and "node 6 up (os4_attitude)" in stages
     assert (tmp_path / "hosted" / "mcuhost1.log").read_text().count("hosted with") == 3
     same = compare_runs(hosted.out_dir, single.out_dir)
     assert all(same[k] for k in ("timeseries", "plant", "can_log_per_node",

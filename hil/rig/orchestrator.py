@@ -326,7 +326,7 @@ class Rig:
         for n in sc.nodes:
             role = node_role(self.hosts, n.id)
             self.procs.wait_output(role, f"mcu {n.firmware} node {n.id} on ")
-            say(f"node {n.id} up ({n.firmware}, process {role})")
+            say(f"node {n.id} up ({n.firmware}{'' if role == f'mcu{n.id}' else ', in ' + role})")
         self.procs.wait_output("gateway", "gateway:")
         say(f"gateway up (MAVLink {mav})")
         if with_gcs:
