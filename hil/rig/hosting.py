@@ -38,8 +38,8 @@ if TYPE_CHECKING:
     from hil.rig.procs import ProcessGroup
     from hil.rig.scenario import NodeSpec, Scenario, Step
 
-__all__ = ["HOST_ROLE", "check_hosted", "host_argv", "host_groups", "node_role", "parse_hosts",
-           "placement_dict", "start_hosts"]
+__all__ = ["HOST_ROLE", "check_hosted", "host_argv", "host_groups", "hosts_text", "node_role",
+           "parse_hosts", "placement_dict", "start_hosts"]
 
 #: role of the K-th host process (K from 1)
 HOST_ROLE = "mcuhost{}"
@@ -153,6 +153,12 @@ def start_hosts(procs: ProcessGroup, sc: Scenario, groups: Groups, bus: str, out
                          plant_timeout_s=sc.plant_timeout_s, store_dir=out)
         pids.append(procs.start(HOST_ROLE.format(k), argv, out / f"{HOST_ROLE.format(k)}.log").pid)
     return pids
+
+
+def hosts_text(groups: Groups) -> str:
+    """For the console: ``; mcuhost1 hosts node(s) 1, 2, 3`` per host ("" with none)."""
+    return "".join(f"; {HOST_ROLE.format(k)} hosts node(s) {', '.join(map(str, g))}"
+                   for k, g in enumerate(groups, 1))
 
 
 def placement_dict(value: str, groups: Groups, node_ids: Sequence[int]) -> dict[str, object]:

@@ -43,7 +43,7 @@ from hil.rig.finish import (
     write_run_inputs,
 )
 from hil.rig.gcs import LOCKSTEP_PATIENCE, GroundStation
-from hil.rig.hosting import HOST_ROLE, host_groups, node_role, placement_dict, start_hosts
+from hil.rig.hosting import host_groups, hosts_text, node_role, placement_dict, start_hosts
 from hil.rig.outputs import LoggedFrame, write_param_defs, write_timebase
 from hil.rig.placement import CpuPlan, plan_cpus
 from hil.rig.procs import ProcessGroup, start_timeout_s
@@ -318,9 +318,8 @@ class Rig:
                                    out / "gateway.log")
         if gateway.pid is not None:
             self.placement.place_rest(gateway.pid)
-        where = "".join(f"; {HOST_ROLE.format(k)} hosts node(s) {', '.join(map(str, g))}"
-                        for k, g in enumerate(self.hosts, 1))
-        say(f"started plant, {len(sc.nodes)} node(s) and gateway{where}; waiting for them")
+        say(f"started plant, {len(sc.nodes)} node(s) and gateway{hosts_text(self.hosts)}; "
+            "waiting for them")
         self.procs.wait_output("plant", "plant ")
         say(f"plant up ({sc.plant_model})")
         for n in sc.nodes:
