@@ -8,6 +8,7 @@
   plant-lost watchdog of each armed node, the safe stop of every node.
 * A real ``hil mcu-host`` process with three nodes, SIGTERMed: every node drives its outputs
   safe and sends its final NODE_STATUS (FAULT, no fault bit), and the process exits 0.
+  A host whose parent is gone (``$HIL_PARENT_PID`` not its parent) stops the same way.
 * A real hosted run of ``os4_recovery_pd`` (cut to its first 0.8 s, as ``test_inprocess``
   does; nodes 1-3 in one host, 4-5 in another, 6 in its own process) gives the in-process
   run's ``timeseries.csv`` and ``plant.csv`` byte for byte and the same frames per node in
@@ -38,7 +39,7 @@ from hil.bus.connection import open_bus
 from hil.bus.mesh import MeshChannel
 from hil.bus.wakeable import with_descriptor
 from hil.errors import ConfigError
-from hil.lifeline import stop_process
+from hil.lifeline import PARENT_ENV, stop_process
 from hil.protocol.codec import Codec, Frame
 from hil.rig.failsafe import BusWatch
 from hil.rig.hosting import host_groups
@@ -272,3 +273,25 @@ def test_a_hosted_run_is_the_inprocess_run(tmp_path: Path) -> None:
 def test_a_host_needs_a_node() -> None:
     with pytest.raises(ValueError, match="at least one node"):
         NodeHost([])
+
+
+def test_a_host_whose_parent_is_gone_stops_every_node_safe(tmp_path: Path) -> None:
+    """``$HIL_PARENT_PID`` names a process that is not the host's parent: each runner's
+    parent watch sees it at its first poll, and the host stops all its nodes safe."""
+    channel = MeshChannel(f"hA_orph_{os.getpid()}").start()
+    watch = BusWatch(channel.conn)
+    try:
+        env = {**os.environ, "PYTHONPATH": str(ROOT), PARENT_ENV: str(os.getpid() + 10**6)}
+        r = subprocess.run([sys.executable, "-m", "hil.cli", "mcu-host", "--bus", channel.conn,
+                            "--node", "motor_module:1", "--node", "motor_module:2"], cwd=ROOT,
+                           env=env, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert "parent process" in r.stderr and "gone: stopping" in r.stderr, r.stderr
+        time.sleep(0.3)
+        for nid in (1, 2):  # the first status, then the clean stop's
+            states = [(s.frame["state"], s.frame["fault"])
+                      for s in watch.frames("NODE_STATUS", nid)]
+            assert states[-1] == (int(NodeState.FAULT), 0), (nid, states)
+    finally:
+        watch.close()
+        channel.close()
