@@ -93,6 +93,28 @@ def test_a_barrier_no_frame_can_meet_fails_at_once() -> None:
     plant.shutdown()
 
 
+def test_per_node_comparison_allows_only_a_race_between_senders(tmp_path: Path) -> None:
+    """A node's NODE_STATUS (no barrier waits for it) logged a frame later among the plant's
+    frames to that node is the same run; a frame changed, lost or reordered within one sender
+    is not."""
+    plant = ["(0.001000) hil 305#0100020003000400 R", "(0.001000) hil 315#0100020003000400 R",
+             "(0.002000) hil 305#0200020003000400 R"]
+    status = "(0.001000) hil 705#02 R"
+
+    def by_node(*lines: str) -> dict[int, dict[str, list[str]]]:
+        log = tmp_path / "can.log"
+        log.write_text("\n".join(lines) + "\n")
+        return can_log_by_node(log)
+
+    ref = by_node(plant[0], status, plant[1], plant[2])
+    assert ref[5] == {"PLANT": ["305#0100020003000400", "315#0100020003000400",
+                                "305#0200020003000400"], "MCU": ["705#02"]}
+    assert by_node(plant[0], plant[1], status, plant[2]) == ref  # the race: same run
+    assert by_node(plant[1], plant[0], status, plant[2]) != ref  # the plant's order changed
+    assert by_node(plant[0], status, plant[2]) != ref  # a frame lost
+    assert by_node(plant[0], "(0.001000) hil 705#03 R", plant[1], plant[2]) != ref
+
+
 def test_inprocess_refuses_what_needs_processes() -> None:
     sc = load_scenario("os4_motor_step")
     with pytest.raises(ConfigError, match="lockstep only"):

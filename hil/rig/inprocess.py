@@ -335,16 +335,21 @@ def run_inprocess(
                       side=side)
 
 
-def can_log_by_node(log: Path) -> dict[int, list[str]]:
-    """``can.log`` as node ID (the CAN ID's low 4 bits) → that node's frames (``ID#data``) in
-    the order logged, without time stamps: every frame, and the order of everything to and
-    from each node, but neither the interleaving of different nodes nor the step a frame no
-    barrier waits for was logged at — both vary between multi-process runs (a node's frame
-    that the plant does not wait for races the plant's next frames to the logger)."""
-    out: dict[int, list[str]] = {}
+def can_log_by_node(log: Path) -> dict[int, dict[str, list[str]]]:
+    """``can.log`` as node ID (the CAN ID's low 4 bits) → sender (the DBC's: ``PLANT``,
+    ``SIM``, ``GATEWAY``, ``MCU``) → that sender's frames of that node (``ID#data``) in the
+    order logged, without time stamps: every frame, and the order of what each sender sent to
+    or from each node, but neither the interleaving of different nodes or senders nor the step
+    a frame no barrier waits for was logged at — both vary between multi-process runs (a
+    node's frame that the plant does not wait for, its NODE_STATUS, races the plant's next
+    frames to that node to the logger)."""
+    senders = {m.frame_id & ~0xF: (m.senders or ["?"])[0] for m in Codec().db.messages}
+    out: dict[int, dict[str, list[str]]] = {}
     for line in log.read_text().splitlines():
         frame = line.split()[2]
-        out.setdefault(int(frame.split("#")[0], 16) & 0xF, []).append(frame)
+        can_id = int(frame.split("#")[0], 16)
+        by_sender = out.setdefault(can_id & 0xF, {})
+        by_sender.setdefault(senders.get(can_id & ~0xF, "?"), []).append(frame)
     return out
 
 
