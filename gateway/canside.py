@@ -19,7 +19,7 @@ import can
 from firmware_sim.eeprom import ParamStatus
 from firmware_sim.node import AckResult, Fault, NodeCommand, NodeState
 from hil.errors import PeerTimeoutError
-from hil.protocol.codec import BadFrame, BadReason, Codec, Frame
+from hil.protocol.codec import BadFrame, BadReason, Codec, EncodedMessage, Frame
 
 __all__ = ["CanSide", "NodeInfo", "ParamEntry", "SimClock"]
 
@@ -203,6 +203,8 @@ class CanSide:
         for raw in self.raw_listeners:
             raw(msg)
         f = self.codec.decode(msg)
+        if type(msg) is EncodedMessage:
+            msg.drop_view()  # the in-process rig's last reader: see EncodedMessage.drop_view
         if isinstance(f, BadFrame):
             if f.reason == BadReason.EXTENDED_ID:
                 self.foreign += 1  # 29-bit traffic (DroneCAN...): not ours, maybe forwarded

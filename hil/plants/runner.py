@@ -252,7 +252,7 @@ class PlantRunner:
         # rows go out in blocks: one csv call per RECORD_BLOCK steps (a lockstep step is
         # ~100 µs, and a DictWriter row cost ~6 µs of it)
         self._rows.append([self.step, round(self.step * self.period_s, 9),
-                           *[truth[k] for k in self._fields]])
+                           *map(truth.__getitem__, self._fields)])
         if len(self._rows) >= RECORD_BLOCK:
             self._flush_rows()
 

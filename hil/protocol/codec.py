@@ -10,12 +10,18 @@ format is part of the message, as a controller filtering on it would see. Extend
 IDs are not the protocol's (``BadReason.EXTENDED_ID``). Decoding never raises on bad input: a frame
 that cannot be understood comes back as a :class:`BadFrame` value with the reason, so callers
 count and drop it, as pymavlink's robust parser returns ``MAVLink_bad_data``.
+
+A frame made by :meth:`Codec.encode` is an :class:`EncodedMessage`: it remembers the signals it
+was made from, so decoding it again in the same process (the in-process rig hands one object to
+every member of its bus) returns the :class:`Frame` without reading the bits, once the message
+is checked to be still what was encoded (see :class:`EncodedMessage`).
 """
 
 from __future__ import annotations
 
 import enum
 import importlib.resources
+import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cache
@@ -33,6 +39,7 @@ __all__ = [
     "BadFrame",
     "BadReason",
     "Codec",
+    "EncodedMessage",
     "Frame",
     "load_database",
 ]
@@ -146,6 +153,109 @@ def _fast_plan(plan: tuple[_PlanSignal, ...] | None) -> tuple[_FastSignal, ...] 
                  for name, start, n, signed, lo, hi in plan)
 
 
+def _representable(n: int, signed: bool) -> tuple[int, int]:
+    """The values an ``n``-bit field holds: two's complement when ``signed``."""
+    return (-(1 << (n - 1)), (1 << (n - 1)) - 1) if signed else (0, (1 << n) - 1)
+
+
+#: struct codes of the whole-byte integer fields, by (bits, signed)
+_STRUCT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
+                 (32, False): "I", (32, True): "i", (64, False): "Q", (64, True): "q"}
+
+# What decode reads of a struct plan: the layout, the signal names in plan order, and the
+# signals whose DBC range is narrower than their field (index, name, raw minimum, maximum).
+_StructPlan = tuple[struct.Struct, tuple[str, ...], tuple[tuple[int, str, int, int], ...]]
+
+
+def _struct_plan(plan: tuple[_PlanSignal, ...] | None, length: int) -> _StructPlan | None:
+    """The bit plan as one ``struct`` layout, when every signal is a whole 8/16/32/64-bit
+    field on a byte boundary, in increasing start order (gaps become pad bytes); else None.
+
+    ``struct`` reads little-endian two's complement fields as the bit plan's shift, mask and
+    sign step does (a test compares both on random payloads); only the signals whose DBC range
+    is narrower than the field still need the range check.
+    """
+    if plan is None:
+        return None
+    fmt, pos = "<", 0
+    for _name, start, n, signed, _lo, _hi in plan:
+        code = _STRUCT_CODES.get((n, signed))
+        if code is None or start % 8 or start < pos:
+            return None
+        fmt += "x" * ((start - pos) // 8) + code
+        pos = start + n
+    if pos > 8 * length:
+        return None
+    fmt += "x" * ((8 * length - pos) // 8)
+    checks = tuple((i, name, lo, hi) for i, (name, _, n, signed, lo, hi) in enumerate(plan)
+                   if (lo, hi) != _representable(n, signed))
+    return struct.Struct(fmt), tuple(sig[0] for sig in plan), checks
+
+
+def _exact(plan: tuple[_PlanSignal, ...] | None, length: int) -> bool:
+    """True when every value :meth:`Codec.encode` accepts decodes back to itself: distinct
+    names, fields inside the message and not overlapping, each DBC range inside what its
+    field holds (a value the field cannot hold would be masked on the wire)."""
+    if plan is None or len({sig[0] for sig in plan}) != len(plan):
+        return False
+    used = 0
+    for _name, start, n, signed, lo, hi in plan:
+        bits = ((1 << n) - 1) << start
+        rlo, rhi = _representable(n, signed)
+        if start < 0 or start + n > 8 * length or used & bits or lo < rlo or hi > rhi:
+            return False
+        used |= bits
+    return True
+
+
+class EncodedMessage(can.Message):
+    """A :class:`can.Message` made by :meth:`Codec.encode`, which keeps the signals it was made
+    from: a codec on the same database decodes it to the same :class:`Frame` as it would from
+    the bits (built once, then shared by every reader of the message: frames are read-only),
+    while the message is still as encoded — same ID, payload and flags, none of error, remote,
+    extended or bit-rate switch set (anything else is decoded from the bits). Only messages
+    whose every accepted value decodes back to itself carry the signals (``_exact``).
+    """
+
+    __slots__ = ("_aid", "_db", "_fd", "_frame", "_payload", "_signals")
+
+    def __init__(self, arbitration_id: int, payload: bytes, is_fd: bool,
+                 db: cantools.database.can.Database | None, signals: dict[str, int]) -> None:
+        # every slot as ``can.Message(arbitration_id=..., data=payload, is_extended_id=False,
+        # is_fd=...)`` sets it (a test compares them all), without its keyword handling
+        self.timestamp = 0.0
+        self.arbitration_id = arbitration_id
+        self.is_extended_id = False
+        self.is_remote_frame = False
+        self.is_error_frame = False
+        self.channel = None
+        self.is_fd = is_fd
+        self.is_rx = True
+        self.bitrate_switch = False
+        self.error_state_indicator = False
+        self.data = bytearray(payload)
+        self.dlc = len(payload)
+        self._db = db
+        self._aid = arbitration_id
+        self._fd = is_fd
+        self._payload = payload
+        self._signals: dict[str, int] | None = signals
+        self._frame: Frame | None = None
+
+    def drop_view(self) -> None:
+        """Forget the signals, keep the bytes: for the last reader of the message (the
+        in-process gateway, after which only the CAN logger keeps it, for the run's files),
+        so what outlives the exchange is no larger than a plain message. A later decode
+        reads the bits."""
+        self._db = self._signals = self._frame = None
+        self._payload = b""
+
+
+# What decode reads per base ID: name, length (bytes), CAN FD, bit plan (masks and sign bits
+# computed: :func:`_fast_plan`), struct plan (:func:`_struct_plan`), the cantools message.
+_Dec = tuple[str, int, bool, "tuple[_FastSignal, ...] | None", "_StructPlan | None", Any]
+
+
 class Codec:
     """Encode and decode protocol frames.
 
@@ -158,10 +268,11 @@ class Codec:
         self._by_name: dict[str, Any] = {}
         self._plans: dict[str, tuple[_PlanSignal, ...]] = {}
         #: per base ID / per name, what decode / encode read on every frame (cantools'
-        #: properties are Python calls): name, length (bytes), CAN FD, bit plan (masks and
-        #: sign bits computed: :func:`_fast_plan`), and for decode the cantools message
-        self._dec: dict[int, tuple[str, int, bool, tuple[_FastSignal, ...] | None, Any]] = {}
-        self._enc: dict[str, tuple[int, int, bool, tuple[_FastSignal, ...] | None]] = {}
+        #: properties are Python calls): see ``_Dec``; for encode: base ID, length (bytes),
+        #: CAN FD, bit plan, and the database when the message is exact (:func:`_exact`)
+        self._dec: dict[int, _Dec] = {}
+        self._enc: dict[str, tuple[int, int, bool, tuple[_FastSignal, ...] | None,
+                                   cantools.database.can.Database | None]] = {}
         for msg in self.db.messages:
             if msg.frame_id & NODE_MASK:
                 raise ProtocolError(f"DBC message {msg.name}: id {msg.frame_id:#x} has node bits")
@@ -171,8 +282,10 @@ class Codec:
             if plan is not None:
                 self._plans[msg.name] = plan
             fast = _fast_plan(plan)
-            self._dec[msg.frame_id] = (msg.name, msg.length, bool(msg.is_fd), fast, msg)
-            self._enc[msg.name] = (int(msg.frame_id), msg.length, bool(msg.is_fd), fast)
+            self._dec[msg.frame_id] = (msg.name, msg.length, bool(msg.is_fd), fast,
+                                       _struct_plan(plan, msg.length), msg)
+            self._enc[msg.name] = (int(msg.frame_id), msg.length, bool(msg.is_fd), fast,
+                                   self.db if _exact(plan, msg.length) else None)
 
     def seq_mask(self, name: str) -> int:
         """Bit mask of frame ``name``'s ``seq`` signal (0 when it has none)."""
@@ -201,7 +314,7 @@ class Codec:
             raise ProtocolError(f"no frame named {name!r} in the DBC")
         if not 0 <= node <= MAX_NODE:
             raise ProtocolError(f"node id must be 0..{MAX_NODE}, got {node}")
-        base, length, fd, plan = known
+        base, length, fd, plan, exact_db = known
         fid = base | node
         if plan is not None and len(signals) == len(plan):
             raw = 0
@@ -211,8 +324,8 @@ class Codec:
                     break  # cantools gives the exact refusal (or converts a float)
                 raw |= (v & mask) << start
             else:
-                return can.Message(arbitration_id=fid, data=raw.to_bytes(length, "little"),
-                                   is_extended_id=False, is_fd=fd)
+                return EncodedMessage(fid, raw.to_bytes(length, "little"), fd, exact_db,
+                                      signals)
         msg = self._by_name[name]
         try:
             data = msg.encode(signals, scaling=False, strict=True)
@@ -223,13 +336,34 @@ class Codec:
 
     def decode(self, message: can.Message) -> Frame | BadFrame:
         """Decode a received frame; a frame that can't be understood is a :class:`BadFrame`."""
+        if type(message) is EncodedMessage and message._db is self.db:
+            m = message
+            if (m.data == m._payload and m.arbitration_id == m._aid and m.is_fd is m._fd
+                    and not (m.is_extended_id or m.is_remote_frame or m.is_error_frame
+                             or m.bitrate_switch)):
+                frame = m._frame
+                if frame is None or frame.timestamp is not m.timestamp:
+                    frame = m._frame = self._known_frame(m)
+                return frame
         if message.is_error_frame:
             return BadFrame(BadReason.ERROR_FRAME, message.arbitration_id, bytes(message.data))
         if message.is_remote_frame and not message.is_extended_id:
             return BadFrame(BadReason.REMOTE, message.arbitration_id, bytes(message.data))
-        return self.decode_fields(message.arbitration_id, bytes(message.data),
-                                  message.timestamp, extended=message.is_extended_id,
-                                  fd=message.is_fd, brs=message.bitrate_switch)
+        return self._decode(message.arbitration_id, message.data, message.timestamp,
+                            message.is_extended_id, message.is_fd, message.bitrate_switch)
+
+    def _known_frame(self, m: EncodedMessage) -> Frame:
+        """The frame of an unchanged :class:`EncodedMessage` of this database: its signals in
+        the DBC's order, as decoding its bits gives them."""
+        known = self._dec[m._aid & ~NODE_MASK]
+        if m._frame is not None:
+            signals = m._frame.signals  # only the time stamp changed
+        else:
+            given = m._signals
+            assert given is not None  # dropped with the database (drop_view)
+            signals = {sig[0]: given[sig[0]] for sig in known[3] or ()}
+            m._signals = None  # the frame holds them now
+        return Frame(known[0], m._aid & NODE_MASK, signals, m.timestamp)
 
     def decode_fields(self, aid: int, data: bytes, timestamp: float = 0.0, *,
                       extended: bool = False, fd: bool = False, brs: bool = False) \
@@ -241,24 +375,40 @@ class Codec:
         :param timestamp: the frame's time stamp (s), kept in the :class:`Frame`.
         :param extended: a 29-bit ID; :param fd: a CAN FD frame; :param brs: bit-rate switch.
         """
+        return self._decode(aid, data, timestamp, extended, fd, brs)
+
+    def _decode(self, aid: int, data: bytes | bytearray, timestamp: float, extended: bool,
+                fd: bool, brs: bool) -> Frame | BadFrame:
+        """:meth:`decode_fields`, positional (``data`` may be the message's bytearray: it is
+        copied to ``bytes`` only for a :class:`BadFrame`)."""
         if extended:
-            return BadFrame(BadReason.EXTENDED_ID, aid, data)
+            return BadFrame(BadReason.EXTENDED_ID, aid, bytes(data))
         known = self._dec.get(aid & ~NODE_MASK)
         if known is None:
-            return BadFrame(BadReason.UNKNOWN_ID, aid, data)
-        name, length, mfd, plan, msg = known
+            return BadFrame(BadReason.UNKNOWN_ID, aid, bytes(data))
+        name, length, mfd, plan, sp, msg = known
         if bool(fd) != mfd or (brs and not mfd):
             return BadFrame(
-                BadReason.FRAME_FORMAT, aid, data,
+                BadReason.FRAME_FORMAT, aid, bytes(data),
                 f"{name} is a {'CAN FD' if mfd else 'classic CAN'} frame; got "
                 f"{'FD' if fd else 'classic'}"
                 f"{' with bit-rate switch' if brs else ''}",
             )
         if len(data) != length:
             return BadFrame(
-                BadReason.BAD_DLC, aid, data,
+                BadReason.BAD_DLC, aid, bytes(data),
                 f"{name} needs {length} bytes, got {len(data)}",
             )
+        if sp is not None:
+            layout, names, checks = sp
+            values = layout.unpack(data)
+            for i, sname, lo, hi in checks:
+                v = values[i]
+                if not lo <= v <= hi:
+                    return BadFrame(BadReason.UNDECODABLE, aid, bytes(data),
+                                    f"{name}.{sname}={v} out of range")
+            return Frame(name, aid & NODE_MASK, dict(zip(names, values, strict=True)),
+                         timestamp)
         if plan is not None:
             raw = int.from_bytes(data, "little")
             out: dict[str, int] = {}
@@ -267,10 +417,11 @@ class Codec:
                 if v & sign:
                     v -= mask + 1
                 if not lo <= v <= hi:
-                    return BadFrame(BadReason.UNDECODABLE, aid, data,
+                    return BadFrame(BadReason.UNDECODABLE, aid, bytes(data),
                                     f"{name}.{sname}={v} out of range")
                 out[sname] = v
             return Frame(name, aid & NODE_MASK, out, timestamp)
+        data = bytes(data)
         try:
             signals = msg.decode(data, decode_choices=False, scaling=False)
         except (cantools.database.DecodeError, ValueError) as exc:  # pragma: no cover

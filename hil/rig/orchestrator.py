@@ -106,6 +106,7 @@ class BusLogger:
         self.node_status: dict[int, tuple[int, int]] = {}
         self.sim_status: tuple[int, int] = (-1, -1)  # (state, step) of the last SIM_STATUS
         self._last_status_data = b""
+        self._stamp_step, self._stamp = -1, 0.0  # lockstep: the last step and its stamp, s
         self._cond = threading.Condition()
         self._thread = threading.Thread(target=self._run, name="bus-logger", daemon=True)
 
@@ -144,20 +145,25 @@ class BusLogger:
             if msg is None:
                 continue
             with self._cond:
+                status = False
                 while msg is not None:
-                    self._take(msg)
+                    status |= self._take(msg)
                     msg = recv(timeout=0.0)
+                if status:  # waiters run once the lock is released: one wake-up per batch
+                    self._cond.notify_all()
             if self.lockstep:
                 self._stop.wait(self.BATCH_PAUSE_S)
 
     def take(self, msg: can.Message) -> None:
-        """Account for one frame received outside the thread (the in-process mode's bus
-        delivers each frame here; :meth:`start` is then never called)."""
-        with self._cond:
-            self._take(msg)
+        """Account for one frame received outside the thread: the in-process mode's bus
+        delivers each frame here, in the one thread that also reads what the logger keeps
+        (:meth:`start` is then never called). No lock is taken and no one waits on the
+        condition (:meth:`stop_recording_at` of that thread finds its answer at once)."""
+        self._take(msg)
 
-    def _take(self, msg: can.Message) -> None:
-        """Account for one frame (the condition's lock is held)."""
+    def _take(self, msg: can.Message) -> bool:
+        """Account for one frame (in the thread: the condition's lock is held); True when
+        it was a new ``SIM_STATUS`` (:attr:`sim_status` changed: waiters to notify)."""
         aid = msg.arbitration_id
         status = None
         if aid & ~0xF in self._seq_bases and len(msg.data) >= 2:
@@ -169,21 +175,28 @@ class BusLogger:
             status = (msg.data[0], self.step)
         elif aid & ~0xF == self._node_status_base and len(msg.data) >= 1:
             self.node_status[aid & 0xF] = (msg.data[0] & 0xF, msg.data[0] >> 4)
-        if status is not None and bytes(msg.data) == self._last_status_data:
-            return  # a paused plant's liveness repeat: keep the first only
         if status is not None:
-            self._last_status_data = bytes(msg.data)
+            data = bytes(msg.data)
+            if data == self._last_status_data:
+                return False  # a paused plant's liveness repeat: keep the first only
+            self._last_status_data = data
         if self.recording:
-            t = self.step * self.period_s if self.lockstep else (
-                0.0 if self._held else (time.monotonic_ns() - self._t0) / 1e9)
-            frame = LoggedFrame(round(t, 9), self.step, msg)
+            if self.lockstep:
+                step = self.step
+                if step != self._stamp_step:  # the stamp of a step, computed once per step
+                    self._stamp_step, self._stamp = step, round(step * self.period_s, 9)
+                t = self._stamp
+            else:
+                t = round(0.0 if self._held else (time.monotonic_ns() - self._t0) / 1e9, 9)
+            frame = LoggedFrame(t, self.step, msg)
             if self.keep:
                 self.frames.append(frame)
             if self.sink is not None:
                 self.sink(frame)
         if status is not None:
             self.sim_status = status
-            self._cond.notify_all()
+            return True
+        return False
 
     def stop_recording_at(self, step: int, timeout_s: float = 5.0) -> None:
         """Stop recording once this logger has seen the plant pause at ``step`` (so the log

@@ -161,21 +161,23 @@ class OS4MotorPlant(PlantModel):
         p, u = self.p, self.voltage
         h = dt_s / self.substeps
         w, th = self.omega, self.theta
-        # motor_derivative inlined with its constants hoisted (the same expression, so the
-        # same bits; a lockstep step is ~100 µs and the calls were 8 µs of it)
+        # motor_derivative inlined at each RK4 stage with its constants hoisted: the same
+        # expression on the same operands in the same order, so the same bits (a test
+        # compares it with the stage-by-stage form); the calls were a tenth of a step
         tau, lc, drive = p.tau, p.load_coeff, u / (p.k_m * p.tau)
-
-        def f(w: float) -> float:
-            return -w / tau - lc * w * abs(w) + drive
-
+        hh, h6 = 0.5 * h, h / 6.0
+        fabs = abs
         for _ in range(self.substeps):
-            k1 = f(w)
-            k2 = f(w + 0.5 * h * k1)
-            k3 = f(w + 0.5 * h * k2)
-            k4 = f(w + h * k3)
+            k1 = -w / tau - lc * w * fabs(w) + drive
+            x = w + hh * k1
+            k2 = -x / tau - lc * x * fabs(x) + drive
+            x = w + hh * k2
+            k3 = -x / tau - lc * x * fabs(x) + drive
+            x = w + h * k3
+            k4 = -x / tau - lc * x * fabs(x) + drive
             # θ integrates ω exactly along the same RK4 stages (Simpson on ω)
-            th += h * (w + (h / 6.0) * (k1 + k2 + k3))
-            w += (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            th += h * (w + h6 * (k1 + k2 + k3))
+            w += h6 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         self.omega, self.theta = w, th
 
     def sample(self, step: int) -> list[SensorFrame]:
