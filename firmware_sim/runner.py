@@ -338,11 +338,15 @@ class NodeRunner:
         node.receive(msg)
         consumed = node.service()
         ticked = False
-        if msg.arbitration_id in self._sensor_ids and \
-                any(f.name in self._tick_names for f in consumed):
-            node.tick()
-            ticked = True
-        self.flush()
+        if msg.arbitration_id in self._sensor_ids:
+            names = self._tick_names
+            for f in consumed:  # any() without a generator per frame
+                if f.name in names:
+                    node.tick()
+                    ticked = True
+                    break
+        if node.tx or node.tx_last:
+            self.flush()
         return ticked
 
     def close(self) -> None:

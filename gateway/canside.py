@@ -162,9 +162,25 @@ class CanSide:
         self._seq: dict[int, int] = {}
         self._pending: deque[Frame] = deque()
         self._new_nodes: deque[int] = deque()
+        #: called with every decoded frame, after the listeners of :meth:`add_listener`
         self.listeners: list[Callable[[Frame], None]] = []
+        self._subscribers: list[tuple[Callable[[Frame], None], Callable[[str], bool] | None]] = []
+        #: frame name → the subscribers that claim it, in the order they were added
+        self._routes: dict[str, tuple[Callable[[Frame], None], ...]] = {}
         self.raw_listeners: list[Callable[[can.Message], None]] = []
         self.vanished: list[int] = []
+
+    def add_listener(self, listener: Callable[[Frame], None],
+                     claims: Callable[[str], bool] | None = None) -> None:
+        """Call ``listener`` with each decoded frame whose DBC name ``claims`` accepts
+        (asked once per name; None: every frame), in the order listeners were added."""
+        self._subscribers.append((listener, claims))
+        self._routes.clear()
+
+    def _route(self, name: str) -> tuple[Callable[[Frame], None], ...]:
+        route = self._routes[name] = tuple(
+            fn for fn, claims in self._subscribers if claims is None or claims(name))
+        return route
 
     def _next_seq(self, node: int) -> int:
         """Per-node request sequence numbers: a node's traffic never depends on another's."""
@@ -218,6 +234,11 @@ class CanSide:
                 log.debug("dropped %s from node %d: %s=%d", f.name, f.node, sig, f[sig])
                 return None
         self._dispatch(f)
+        route = self._routes.get(f.name)
+        if route is None:
+            route = self._route(f.name)
+        for listener in route:
+            listener(f)
         for listener in self.listeners:
             listener(f)
         return f

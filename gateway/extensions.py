@@ -1,7 +1,8 @@
 """Gateway extensions: MAVLink behaviour for one family of nodes (CMG, OS4 bench...).
 
-An extension sees every decoded CAN frame, may handle MAVLink messages and COMMAND_LONGs the
-core does not, and runs periodic duties (telemetry). The core loads every extension in
+An extension sees every decoded CAN frame it claims (:meth:`GatewayExtension.claims`), may
+handle MAVLink messages and COMMAND_LONGs the core does not, and runs periodic duties
+(telemetry). The core loads every extension in
 :data:`EXTENSIONS`; each acts only on its own frames, so loading all is harmless.
 """
 
@@ -57,7 +58,14 @@ class GatewayExtension:
         self.svc = svc
 
     def on_frame(self, frame: Frame) -> None:
-        """Every decoded CAN frame the gateway receives."""
+        """Every decoded CAN frame the gateway receives (of the names :meth:`claims`)."""
+
+    def claims(self, name: str) -> bool:
+        """True when :meth:`on_frame` may act on frames of DBC message ``name``: the gateway
+        hands it only those (asked once per name; the default: every frame). A claim wider
+        than what ``on_frame`` acts on is harmless, a narrower one loses frames
+        (``tests/test_frame_fastpaths.py`` checks the shipped extensions)."""
+        return True
 
     def on_message(self, msg: Any) -> bool:
         """A MAVLink message the core did not handle; True if handled."""

@@ -235,7 +235,7 @@ class MavlinkService(ParamService, CommandService, TelemetryService):
         can.on_event = self.statustext
         self.extensions = extensions(self)
         for ext in self.extensions:
-            can.listeners.append(ext.on_frame)
+            can.add_listener(ext.on_frame, ext.claims)
 
     def stats(self) -> dict[str, Any]:
         """Link, command, forwarding and CAN counters (JSON-able)."""

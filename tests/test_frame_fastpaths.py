@@ -299,3 +299,60 @@ def test_motor_rk4_inlined_is_bit_identical(substeps: int) -> None:
         _advance_by_stages(b, 1e-3)
         assert (a.omega.hex(), a.theta.hex()) == (b.omega.hex(), b.theta.hex()), k
     assert a.omega > 0  # it spun up from running backwards
+
+
+def _frames_named(msg: Any) -> list[Frame]:
+    out = []
+    for node in (0, 1, 2, 5):
+        for pick in (lambda s: int(s.minimum), lambda s: int(s.maximum),
+                     lambda s: (int(s.minimum) + int(s.maximum)) // 2):
+            out.append(Frame(msg.name, node, {s.name: pick(s) for s in msg.signals}))
+    return out
+
+
+@pytest.mark.parametrize("name", ["cmg", "os4", "planar_quad", "ugv"])
+def test_extensions_act_on_no_frame_they_do_not_claim(name: str) -> None:
+    # the gateway hands an extension only the frames it claims: on every other frame of the
+    # DBC its on_frame must do nothing (no call on the service, no change of its state)
+    from unittest import mock
+
+    from gateway.extensions import load_extensions
+
+    svc = mock.MagicMock()
+    (ext,) = load_extensions(svc, [name])
+    assert any(ext.claims(m.name) for m in MESSAGES)
+    for msg in MESSAGES:
+        if ext.claims(msg.name):
+            continue
+        before = {k: repr(v) for k, v in vars(ext).items()}
+        svc.reset_mock()
+        for frame in _frames_named(msg):
+            ext.on_frame(frame)
+        assert svc.mock_calls == [], msg.name
+        assert {k: repr(v) for k, v in vars(ext).items()} == before, msg.name
+
+
+def test_gateway_routes_frames_to_the_listeners_that_claim_them() -> None:
+    from gateway.canside import CanSide
+
+    bus = OrderedBus()
+    side = CanSide(bus.member())
+    seen: list[tuple[str, str]] = []
+    side.add_listener(lambda f: seen.append(("all", f.name)))
+    side.add_listener(lambda f: seen.append(("motor", f.name)), lambda n: n.startswith("MOTOR"))
+    side.listeners.append(lambda f: seen.append(("legacy", f.name)))
+    src = bus.member()
+    src.send(CODEC.encode("MOTOR_SPEED", 1, seq=1, counts=2, flags=0))
+    src.send(CODEC.encode("SIM_STATUS", 0, state=1, step=1, period_us=1000))
+    while side.drain():
+        pass
+    side.add_listener(lambda f: seen.append(("late", f.name)))  # the routes are rebuilt
+    src.send(CODEC.encode("MOTOR_SPEED", 1, seq=2, counts=2, flags=0))
+    while side.drain():
+        pass
+    assert seen == [("all", "MOTOR_SPEED"), ("motor", "MOTOR_SPEED"), ("legacy", "MOTOR_SPEED"),
+                    ("all", "SIM_STATUS"), ("legacy", "SIM_STATUS"),
+                    ("all", "MOTOR_SPEED"), ("motor", "MOTOR_SPEED"), ("late", "MOTOR_SPEED"),
+                    ("legacy", "MOTOR_SPEED")]
+    for m in list(bus.members):
+        m.shutdown()

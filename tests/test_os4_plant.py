@@ -149,5 +149,5 @@ def test_inlined_rk4_is_bit_identical_to_the_derivative() -> None:
         _advance_by_derivative(b, 1e-3)
         state_a = [*a.eta, *a.eta_dot, *a.omega_m, *a.theta_m, a.t]
         state_b = [*b.eta, *b.eta_dot, *b.omega_m, *b.theta_m, b.t]
-        assert state_a == state_b, k
+        assert [v.hex() for v in state_a] == [v.hex() for v in state_b], k  # bit for bit
     assert a.t > a.hold_s and a.eta_dot != [0.0, 0.0, 0.0]

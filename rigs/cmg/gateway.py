@@ -82,6 +82,9 @@ class CMGExtension(GatewayExtension):
             t = self.cmg[node] = CMGTelemetry(node)
         return t
 
+    def claims(self, name: str) -> bool:
+        return name.startswith("CMG_")
+
     def on_frame(self, frame: Frame) -> None:
         name = frame.name
         if not name.startswith("CMG_") or frame.node == 0:

@@ -69,6 +69,11 @@ class _Pending:
     pwm: set[int] = field(default_factory=set)
 
 
+#: the frames :meth:`OS4Extension.on_frame` acts on
+_CLAIMED = frozenset({"IMU_EULER", "IMU_RATE", "MOTOR_SPEED", "SIM_STATUS", "MOTOR_SETPOINT",
+                      "MOTOR_PWM"})
+
+
 class OS4Extension(GatewayExtension):
     """See the module docstring."""
 
@@ -105,6 +110,9 @@ class OS4Extension(GatewayExtension):
         self._queue: deque[Any] = deque()
 
     # --- CAN side ---------------------------------------------------------------------------
+    def claims(self, name: str) -> bool:
+        return name in _CLAIMED
+
     def on_frame(self, frame: Frame) -> None:
         n = frame.name
         if n == "IMU_EULER":

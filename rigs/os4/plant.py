@@ -292,15 +292,16 @@ class OS4BenchPlant(PlantModel):
     def advance(self, dt_s: float) -> None:
         """RK4 over ``dt_s`` s of :meth:`derivative`, with ``substeps`` sub-steps.
 
-        The derivative is inlined here with its constants hoisted out of the loop: every
-        floating-point operation is the one :meth:`derivative` does, in the same order, so the
-        state is bit for bit the same (``tests/test_os4_plant.py`` compares both); the calls
-        it saves were a third of an in-process OS4 step.
+        The derivative is inlined here with its constants hoisted out of the loop and the
+        14-element state held in scalars: every floating-point operation is one
+        :meth:`derivative` and the list form of RK4 do, in the same order, so the state is
+        bit for bit the same (``tests/test_os4_plant.py`` compares both). Left out are only
+        the stage states of φ θ ψ and θ_m, which no derivative reads. The calls and lists it
+        saves were a third, then a tenth, of an in-process OS4 step.
         """
         ap, mp = self.ap, self.mp
         volts = [mp.v_bat * d / mp.pwm_max for d in self.duty]
         held = self.t < self.hold_s - 1e-12
-        x = [*self.eta, *self.eta_dot, *self.omega_m, *self.theta_m]
         h = dt_s / self.substeps
         r, b, dd, tau, lc = mp.r, mp.b, mp.d, mp.tau, mp.load_coeff
         km_tau = mp.k_m * tau
@@ -309,36 +310,65 @@ class OS4BenchPlant(PlantModel):
         cx, cy, cz = ap.Iy - ap.Iz, ap.Iz - ap.Ix, ap.Ix - ap.Iy
         gx, gy = mp.J_r / ap.Ix, mp.J_r / ap.Iy
         lx, ly = ap.l / ap.Ix, ap.l / ap.Iy
-        zeros = [0.0] * 6
+        fabs = abs
 
-        def f(x: list[float]) -> list[float]:
-            w1, w2, w3, w4 = x[6], x[7], x[8], x[9]
+        def f(dphi: float, dth: float, dpsi: float, w1: float, w2: float, w3: float,
+              w4: float) -> tuple[float, float, float, float, float, float, float]:
+            """:meth:`derivative` of the state's rates: (φ̈ θ̈ ψ̈, ω̇_m1..4)."""
             if held:
-                head = zeros
+                a0 = a1 = a2 = 0.0
             else:
                 p1, p2, p3, p4 = w1 / r, w2 / r, w3 / r, w4 / r  # rotor_inputs
                 s1, s2, s3, s4 = p1 * p1, p2 * p2, p3 * p3, p4 * p4
                 om_r = p2 + p4 - p1 - p3
-                dphi, dth, dpsi = x[3], x[4], x[5]
-                head = [dphi, dth, dpsi,  # eq9_accel
-                        dth * dpsi * cx / ix - gx * dth * om_r + lx * (b * (s4 - s2)),
-                        dphi * dpsi * cy / iy + gy * dphi * om_r + ly * (b * (s3 - s1)),
-                        dphi * dth * cz / iz + dd * (s1 + s3 - s2 - s4) / iz]
-            return [*head,
-                    -w1 / tau - lc * w1 * abs(w1) + v1, -w2 / tau - lc * w2 * abs(w2) + v2,
-                    -w3 / tau - lc * w3 * abs(w3) + v3, -w4 / tau - lc * w4 * abs(w4) + v4,
-                    w1, w2, w3, w4]
+                a0 = dth * dpsi * cx / ix - gx * dth * om_r + lx * (b * (s4 - s2))  # eq9_accel
+                a1 = dphi * dpsi * cy / iy + gy * dphi * om_r + ly * (b * (s3 - s1))
+                a2 = dphi * dth * cz / iz + dd * (s1 + s3 - s2 - s4) / iz
+            return (a0, a1, a2,
+                    -w1 / tau - lc * w1 * fabs(w1) + v1, -w2 / tau - lc * w2 * fabs(w2) + v2,
+                    -w3 / tau - lc * w3 * fabs(w3) + v3, -w4 / tau - lc * w4 * fabs(w4) + v4)
 
+        e0, e1, e2 = self.eta
+        r0, r1, r2 = self.eta_dot
+        w1, w2, w3, w4 = self.omega_m
+        t1, t2, t3, t4 = self.theta_m
         hh, h6 = 0.5 * h, h / 6.0
         for _ in range(self.substeps):
-            k1 = f(x)
-            k2 = f([a + hh * b for a, b in zip(x, k1, strict=True)])
-            k3 = f([a + hh * b for a, b in zip(x, k2, strict=True)])
-            k4 = f([a + h * b for a, b in zip(x, k3, strict=True)])
-            x = [a + h6 * (b1 + 2 * b2 + 2 * b3 + b4)
-                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
-        self.eta, self.eta_dot = x[0:3], x[3:6]
-        self.omega_m, self.theta_m = x[6:10], x[10:14]
+            # stage 1 at x; d/dt(φ θ ψ) is the rates (0 while held), d/dt θ_m is ω_m
+            a0, a1, a2, m1, m2, m3, m4 = f(r0, r1, r2, w1, w2, w3, w4)
+            d0, d1, d2 = (0.0, 0.0, 0.0) if held else (r0, r1, r2)
+            # stage 2 at x + h/2·k1
+            q0, q1, q2 = r0 + hh * a0, r1 + hh * a1, r2 + hh * a2
+            u1, u2, u3, u4 = w1 + hh * m1, w2 + hh * m2, w3 + hh * m3, w4 + hh * m4
+            b0, b1, b2, n1, n2, n3, n4 = f(q0, q1, q2, u1, u2, u3, u4)
+            g0, g1, g2 = (0.0, 0.0, 0.0) if held else (q0, q1, q2)
+            # stage 3 at x + h/2·k2
+            q0, q1, q2 = r0 + hh * b0, r1 + hh * b1, r2 + hh * b2
+            y1, y2, y3, y4 = w1 + hh * n1, w2 + hh * n2, w3 + hh * n3, w4 + hh * n4
+            c0, c1, c2, o1, o2, o3, o4 = f(q0, q1, q2, y1, y2, y3, y4)
+            j0, j1, j2 = (0.0, 0.0, 0.0) if held else (q0, q1, q2)
+            # stage 4 at x + h·k3
+            q0, q1, q2 = r0 + h * c0, r1 + h * c1, r2 + h * c2
+            z1, z2, z3, z4 = w1 + h * o1, w2 + h * o2, w3 + h * o3, w4 + h * o4
+            k0, k1, k2, s1, s2, s3, s4 = f(q0, q1, q2, z1, z2, z3, z4)
+            l0, l1, l2 = (0.0, 0.0, 0.0) if held else (q0, q1, q2)
+            # x + h/6·(k1 + 2·k2 + 2·k3 + k4), component by component
+            e0 = e0 + h6 * (d0 + 2 * g0 + 2 * j0 + l0)
+            e1 = e1 + h6 * (d1 + 2 * g1 + 2 * j1 + l1)
+            e2 = e2 + h6 * (d2 + 2 * g2 + 2 * j2 + l2)
+            r0 = r0 + h6 * (a0 + 2 * b0 + 2 * c0 + k0)
+            r1 = r1 + h6 * (a1 + 2 * b1 + 2 * c1 + k1)
+            r2 = r2 + h6 * (a2 + 2 * b2 + 2 * c2 + k2)
+            t1 = t1 + h6 * (w1 + 2 * u1 + 2 * y1 + z1)
+            t2 = t2 + h6 * (w2 + 2 * u2 + 2 * y2 + z2)
+            t3 = t3 + h6 * (w3 + 2 * u3 + 2 * y3 + z3)
+            t4 = t4 + h6 * (w4 + 2 * u4 + 2 * y4 + z4)
+            w1 = w1 + h6 * (m1 + 2 * n1 + 2 * o1 + s1)
+            w2 = w2 + h6 * (m2 + 2 * n2 + 2 * o2 + s2)
+            w3 = w3 + h6 * (m3 + 2 * n3 + 2 * o3 + s3)
+            w4 = w4 + h6 * (m4 + 2 * n4 + 2 * o4 + s4)
+        self.eta, self.eta_dot = [e0, e1, e2], [r0, r1, r2]
+        self.omega_m, self.theta_m = [w1, w2, w3, w4], [t1, t2, t3, t4]
         self.t += dt_s
 
     # --- sensors --------------------------------------------------------------------------

@@ -74,6 +74,9 @@ class PlanarQuadExtension(GatewayExtension):
                             self.values_period_s)
 
     # --- CAN side ---------------------------------------------------------------------------
+    def claims(self, name: str) -> bool:
+        return name.startswith("PQ_")
+
     def on_frame(self, frame: Frame) -> None:
         n = frame.name
         if not n.startswith("PQ_"):

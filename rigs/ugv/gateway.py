@@ -87,6 +87,9 @@ class UGVExtension(GatewayExtension):
         t_ms = int(time.monotonic() * 1000) & 0xFFFFFFFF
         self.svc.mav.attitude_send(t_ms, self.roll, 0.0, 0.0, self.rate, 0.0, 0.0)
 
+    def claims(self, name: str) -> bool:
+        return name.startswith("UGV_TLM") or name == "UGV_ARM_TLM"
+
     def on_frame(self, frame: Frame) -> None:
         n = frame.name
         if not n.startswith("UGV_TLM") and n != "UGV_ARM_TLM":
