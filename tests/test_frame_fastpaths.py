@@ -4,8 +4,8 @@
   decode (the signals it was encoded from) against decoding a plain copy of its bytes, also
   after the message was changed in any field decode reads, after :meth:`drop_view`, and by a
   codec of another database (which must read the bits).
-* The codec's ``struct`` layouts (``_struct_plan``) against the bit plan on random payloads,
-  and ``_exact`` (which messages may carry their signals) on hand-made plans.
+* ``_exact`` (which messages may carry their signals) on hand-made plans; the plain decode
+  (its frames built by ``_frame``) against the bit plan written out, on random payloads.
 * Bad frames (wrong length, unknown ID, a changed encoded frame) are still counted and dropped
   by the node, the plant and the gateway.
 * :class:`hil.rig.orchestrator.BusLogger`: the in-process ``take`` (no lock) and the thread
@@ -34,7 +34,6 @@ from hil.protocol.codec import (
     Codec,
     EncodedMessage,
     Frame,
-    _bit_plan,
     _exact,
     _fast_plan,
     load_database,
@@ -120,6 +119,7 @@ def test_a_changed_encoded_message_decodes_from_its_fields(msg: Any) -> None:
                 _same(CODEC.decode(enc), CODEC.decode(_plain(enc)))
         enc = CODEC.encode(msg.name, 3, **signals)
         want = CODEC.decode(_plain(enc))
+        assert isinstance(enc, EncodedMessage)
         enc.drop_view()
         _same(CODEC.decode(enc), want)
 
@@ -128,7 +128,9 @@ def test_a_codec_of_another_database_reads_the_bits() -> None:
     # ID 0x100 is MOTOR_SPEED in the shipped DBC; here it is another frame
     dbc = ('VERSION ""\n\nBU_: X\n\nBO_ 256 OTHER: 5 X\n'
            ' SG_ a : 0|8@1+ (1,0) [0|255] "" X\n SG_ b : 8|32@1- (1,0) [-100|100] "" X\n')
-    other = Codec(cantools.database.load_string(dbc, database_format="dbc"))
+    db = cantools.database.load_string(dbc, database_format="dbc")
+    assert isinstance(db, cantools.database.can.Database)
+    other = Codec(db)
     enc = CODEC.encode("MOTOR_SPEED", 1, seq=7, counts=-3, flags=0)
     CODEC.decode(enc)
     got = other.decode(enc)
@@ -139,8 +141,8 @@ def test_a_codec_of_another_database_reads_the_bits() -> None:
 
 
 @pytest.mark.parametrize("msg", MESSAGES, ids=lambda m: m.name)
-def test_struct_layouts_read_what_the_bit_plan_reads(msg: Any) -> None:
-    name, length, _fd, plan, sp, _m = CODEC._dec[msg.frame_id]
+def test_plain_decode_reads_what_the_bit_plan_reads(msg: Any) -> None:
+    name, length, _fd, plan, _m = CODEC._dec[msg.frame_id]
     assert plan is not None
     rng = random.Random(msg.frame_id)
     payloads = [bytes([fill]) * length for fill in (0x00, 0xFF, 0x80, 0x7F)]
@@ -161,10 +163,6 @@ def test_struct_layouts_read_what_the_bit_plan_reads(msg: Any) -> None:
             assert isinstance(got, Frame) and list(got.signals.items()) == list(ref.items())
         else:
             assert isinstance(got, BadFrame) and got.detail == bad
-    bits = _bit_plan(msg)
-    assert bits is not None
-    if all(n in (8, 16, 32, 64) and start % 8 == 0 for _, start, n, *_ in bits):
-        assert sp is not None  # whole-byte fields in order: the struct layout is used
 
 
 def test_exact_plans() -> None:
@@ -214,8 +212,8 @@ def test_bad_frames_are_still_counted_and_dropped(tmp_path: Path) -> None:
         src.send(msg)
     while gw.drain():
         pass
-    while (m := plant.bus.recv(timeout=0)) is not None:
-        assert plant._handle(m) is None
+    while (got := plant.bus.recv(timeout=0)) is not None:
+        assert plant._handle(got) is None
     # every one is node 1's (its filter: node 1 and 0); the plant's filter: MOTOR_PWM only
     assert node.malformed - before[0] == len(bad)
     assert plant.malformed - before[1] == 2
@@ -223,8 +221,8 @@ def test_bad_frames_are_still_counted_and_dropped(tmp_path: Path) -> None:
     ticks = node.ticks
     src.send(good_speed)
     assert node.malformed - before[0] == len(bad) and node.ticks == ticks + 1
-    for m in list(bus.members):
-        m.shutdown()
+    for member in list(bus.members):
+        member.shutdown()
 
 
 def _logger_frames(logger: BusLogger) -> list[tuple[float, int, int, bytes]]:
@@ -304,9 +302,10 @@ def test_motor_rk4_inlined_is_bit_identical(substeps: int) -> None:
 def _frames_named(msg: Any) -> list[Frame]:
     out = []
     for node in (0, 1, 2, 5):
-        for pick in (lambda s: int(s.minimum), lambda s: int(s.maximum),
-                     lambda s: (int(s.minimum) + int(s.maximum)) // 2):
-            out.append(Frame(msg.name, node, {s.name: pick(s) for s in msg.signals}))
+        for which in range(3):
+            vals = {s.name: (int(s.minimum), int(s.maximum),
+                             (int(s.minimum) + int(s.maximum)) // 2)[which] for s in msg.signals}
+            out.append(Frame(msg.name, node, vals))
     return out
 
 
@@ -356,3 +355,21 @@ def test_gateway_routes_frames_to_the_listeners_that_claim_them() -> None:
                     ("legacy", "MOTOR_SPEED")]
     for m in list(bus.members):
         m.shutdown()
+
+
+def test_frame_factory_builds_what_the_dataclass_builds() -> None:
+    import dataclasses
+    import pickle
+
+    from hil.protocol.codec import _frame
+
+    for args in (("MOTOR_SPEED", 1, {"seq": 3, "counts": -2, "flags": 0}, 0.0),
+                 ("SIM_STATUS", 0, {}, 12.25), ("X", 15, {"a": 1}, -0.0)):
+        ref, got = Frame(*args), _frame(*args)
+        assert type(got) is Frame and got == ref and repr(got) == repr(ref)
+        assert list(vars(got).items()) == list(vars(ref).items())
+        assert dataclasses.asdict(got) == dataclasses.asdict(ref)
+        assert dataclasses.replace(got, node=2) == dataclasses.replace(ref, node=2)
+        assert pickle.loads(pickle.dumps(got)) == ref
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            got.node = 3  # type: ignore[misc]

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import enum
 import importlib.resources
-import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cache
@@ -71,6 +70,20 @@ class Frame:
 
     def __getitem__(self, key: str) -> int:
         return self.signals[key]
+
+
+_new_object = object.__new__
+_set_attr = object.__setattr__
+
+
+def _frame(name: str, node: int, signals: Mapping[str, int], timestamp: float) -> Frame:
+    """``Frame(name, node, signals, timestamp)`` without the frozen dataclass's ``__init__``
+    (an ``object.__setattr__`` call per field, a third of a decode): the same instance
+    dictionary, its keys in field order (a test compares both forms)."""
+    f: Frame = _new_object(Frame)
+    _set_attr(f, "__dict__", {"name": name, "node": node, "signals": signals,
+                              "timestamp": timestamp})
+    return f
 
 
 @dataclass(frozen=True)
@@ -158,40 +171,6 @@ def _representable(n: int, signed: bool) -> tuple[int, int]:
     return (-(1 << (n - 1)), (1 << (n - 1)) - 1) if signed else (0, (1 << n) - 1)
 
 
-#: struct codes of the whole-byte integer fields, by (bits, signed)
-_STRUCT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
-                 (32, False): "I", (32, True): "i", (64, False): "Q", (64, True): "q"}
-
-# What decode reads of a struct plan: the layout, the signal names in plan order, and the
-# signals whose DBC range is narrower than their field (index, name, raw minimum, maximum).
-_StructPlan = tuple[struct.Struct, tuple[str, ...], tuple[tuple[int, str, int, int], ...]]
-
-
-def _struct_plan(plan: tuple[_PlanSignal, ...] | None, length: int) -> _StructPlan | None:
-    """The bit plan as one ``struct`` layout, when every signal is a whole 8/16/32/64-bit
-    field on a byte boundary, in increasing start order (gaps become pad bytes); else None.
-
-    ``struct`` reads little-endian two's complement fields as the bit plan's shift, mask and
-    sign step does (a test compares both on random payloads); only the signals whose DBC range
-    is narrower than the field still need the range check.
-    """
-    if plan is None:
-        return None
-    fmt, pos = "<", 0
-    for _name, start, n, signed, _lo, _hi in plan:
-        code = _STRUCT_CODES.get((n, signed))
-        if code is None or start % 8 or start < pos:
-            return None
-        fmt += "x" * ((start - pos) // 8) + code
-        pos = start + n
-    if pos > 8 * length:
-        return None
-    fmt += "x" * ((8 * length - pos) // 8)
-    checks = tuple((i, name, lo, hi) for i, (name, _, n, signed, lo, hi) in enumerate(plan)
-                   if (lo, hi) != _representable(n, signed))
-    return struct.Struct(fmt), tuple(sig[0] for sig in plan), checks
-
-
 def _exact(plan: tuple[_PlanSignal, ...] | None, length: int) -> bool:
     """True when every value :meth:`Codec.encode` accepts decodes back to itself: distinct
     names, fields inside the message and not overlapping, each DBC range inside what its
@@ -252,8 +231,8 @@ class EncodedMessage(can.Message):
 
 
 # What decode reads per base ID: name, length (bytes), CAN FD, bit plan (masks and sign bits
-# computed: :func:`_fast_plan`), struct plan (:func:`_struct_plan`), the cantools message.
-_Dec = tuple[str, int, bool, "tuple[_FastSignal, ...] | None", "_StructPlan | None", Any]
+# computed: :func:`_fast_plan`), the cantools message.
+_Dec = tuple[str, int, bool, "tuple[_FastSignal, ...] | None", Any]
 
 
 class Codec:
@@ -282,8 +261,7 @@ class Codec:
             if plan is not None:
                 self._plans[msg.name] = plan
             fast = _fast_plan(plan)
-            self._dec[msg.frame_id] = (msg.name, msg.length, bool(msg.is_fd), fast,
-                                       _struct_plan(plan, msg.length), msg)
+            self._dec[msg.frame_id] = (msg.name, msg.length, bool(msg.is_fd), fast, msg)
             self._enc[msg.name] = (int(msg.frame_id), msg.length, bool(msg.is_fd), fast,
                                    self.db if _exact(plan, msg.length) else None)
 
@@ -363,7 +341,7 @@ class Codec:
             assert given is not None  # dropped with the database (drop_view)
             signals = {sig[0]: given[sig[0]] for sig in known[3] or ()}
             m._signals = None  # the frame holds them now
-        return Frame(known[0], m._aid & NODE_MASK, signals, m.timestamp)
+        return _frame(known[0], m._aid & NODE_MASK, signals, m.timestamp)
 
     def decode_fields(self, aid: int, data: bytes, timestamp: float = 0.0, *,
                       extended: bool = False, fd: bool = False, brs: bool = False) \
@@ -386,7 +364,7 @@ class Codec:
         known = self._dec.get(aid & ~NODE_MASK)
         if known is None:
             return BadFrame(BadReason.UNKNOWN_ID, aid, bytes(data))
-        name, length, mfd, plan, sp, msg = known
+        name, length, mfd, plan, msg = known
         if bool(fd) != mfd or (brs and not mfd):
             return BadFrame(
                 BadReason.FRAME_FORMAT, aid, bytes(data),
@@ -399,16 +377,6 @@ class Codec:
                 BadReason.BAD_DLC, aid, bytes(data),
                 f"{name} needs {length} bytes, got {len(data)}",
             )
-        if sp is not None:
-            layout, names, checks = sp
-            values = layout.unpack(data)
-            for i, sname, lo, hi in checks:
-                v = values[i]
-                if not lo <= v <= hi:
-                    return BadFrame(BadReason.UNDECODABLE, aid, bytes(data),
-                                    f"{name}.{sname}={v} out of range")
-            return Frame(name, aid & NODE_MASK, dict(zip(names, values, strict=True)),
-                         timestamp)
         if plan is not None:
             raw = int.from_bytes(data, "little")
             out: dict[str, int] = {}
@@ -420,7 +388,7 @@ class Codec:
                     return BadFrame(BadReason.UNDECODABLE, aid, bytes(data),
                                     f"{name}.{sname}={v} out of range")
                 out[sname] = v
-            return Frame(name, aid & NODE_MASK, out, timestamp)
+            return _frame(name, aid & NODE_MASK, out, timestamp)
         data = bytes(data)
         try:
             signals = msg.decode(data, decode_choices=False, scaling=False)
