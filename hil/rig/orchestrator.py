@@ -147,23 +147,22 @@ class BusLogger:
             with self._cond:
                 status = False
                 while msg is not None:
-                    status |= self._take(msg)
+                    status |= self.take(msg)
                     msg = recv(timeout=0.0)
                 if status:  # waiters run once the lock is released: one wake-up per batch
                     self._cond.notify_all()
             if self.lockstep:
                 self._stop.wait(self.BATCH_PAUSE_S)
 
-    def take(self, msg: can.Message) -> None:
-        """Account for one frame received outside the thread: the in-process mode's bus
-        delivers each frame here, in the one thread that also reads what the logger keeps
-        (:meth:`start` is then never called). No lock is taken and no one waits on the
-        condition (:meth:`stop_recording_at` of that thread finds its answer at once)."""
-        self._take(msg)
+    def take(self, msg: can.Message) -> bool:
+        """Account for one frame; True when it was a new ``SIM_STATUS`` (:attr:`sim_status`
+        changed: waiters to notify).
 
-    def _take(self, msg: can.Message) -> bool:
-        """Account for one frame (in the thread: the condition's lock is held); True when
-        it was a new ``SIM_STATUS`` (:attr:`sim_status` changed: waiters to notify)."""
+        The thread calls it with the condition's lock held (and notifies once per batch).
+        The in-process mode's bus delivers each frame here directly, in the one thread that
+        also reads what the logger keeps (:meth:`start` is then never called): no lock is
+        taken and no one waits on the condition (:meth:`stop_recording_at` of that thread
+        finds its answer at once)."""
         aid = msg.arbitration_id
         status = None
         if aid & ~0xF in self._seq_bases and len(msg.data) >= 2:
