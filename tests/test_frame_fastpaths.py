@@ -373,3 +373,13 @@ def test_frame_factory_builds_what_the_dataclass_builds() -> None:
         assert pickle.loads(pickle.dumps(got)) == ref
         with pytest.raises(dataclasses.FrozenInstanceError):
             got.node = 3  # type: ignore[misc]
+
+
+def test_signals_dropped_by_another_reader_meanwhile_are_read_from_the_bits() -> None:
+    # another thread's gateway dropped the signals between this reader's check and its
+    # build: the frame comes from the bits, the same frame
+    enc = CODEC.encode("MOTOR_TLM", 2, setpoint=-5, speed=7, duty=300, state=2, tick=9)
+    assert isinstance(enc, EncodedMessage)
+    want = CODEC.decode(_plain(enc))
+    enc._signals = None  # what drop_view leaves, before its database is cleared
+    _same(CODEC.decode(enc), want)

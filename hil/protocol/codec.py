@@ -332,13 +332,20 @@ class Codec:
 
     def _known_frame(self, m: EncodedMessage) -> Frame:
         """The frame of an unchanged :class:`EncodedMessage` of this database: its signals in
-        the DBC's order, as decoding its bits gives them."""
+        the DBC's order, as decoding its bits gives them. A message whose signals another
+        reader (another thread) dropped meanwhile (:meth:`EncodedMessage.drop_view`) is
+        decoded from its bits."""
         known = self._dec[m._aid & ~NODE_MASK]
-        if m._frame is not None:
-            signals = m._frame.signals  # only the time stamp changed
+        frame = m._frame
+        if frame is not None:
+            signals = frame.signals  # only the time stamp changed
         else:
             given = m._signals
-            assert given is not None  # dropped with the database (drop_view)
+            if given is None:
+                bits = self._decode(m.arbitration_id, m.data, m.timestamp, m.is_extended_id,
+                                    m.is_fd, m.bitrate_switch)
+                assert isinstance(bits, Frame)  # unchanged and exact: its bits decode
+                return bits
             signals = {sig[0]: given[sig[0]] for sig in known[3] or ()}
             m._signals = None  # the frame holds them now
         return _frame(known[0], m._aid & NODE_MASK, signals, m.timestamp)
