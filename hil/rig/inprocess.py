@@ -79,11 +79,17 @@ GC_EVERY_STEPS = 5000
 def check_inprocess(sc: Scenario, settings: RunSettings) -> None:
     """Refuse what the in-process mode cannot run.
 
-    :raises ConfigError: real-time mode, or a timeline action that needs processes.
+    :raises ConfigError: real-time mode, a timeline action that needs processes, or node
+        hosts asked for on the command line or in the environment.
     """
     if settings.mode != "lockstep":
         raise ConfigError(f"--inprocess runs lockstep only (mode {settings.mode} from "
                           f"{settings.sources.get('mode', 'default')})")
+    # a scenario's hosts: is the placement of its processes (as pin:), moot here; asked for
+    # on the command line or in the environment with --inprocess, it is a contradiction
+    if settings.hosts != "off" and settings.sources.get("hosts") != "scenario":
+        raise ConfigError(f"--inprocess has every node in this one process: hosts must be off "
+                          f"(hosts {settings.hosts} from {settings.sources.get('hosts')})")
     for s in sc.timeline:
         if s.action not in GCS_ACTIONS:
             raise ConfigError(f"{sc.path}:{s.line}: {s.action}: needs processes; "
@@ -302,6 +308,8 @@ def run_inprocess(
         results["params"] = rig.gcs.fetch_params()
         say(f"{len(results['params'])} parameters fetched; timeline running")
         rig.logger.start_recording()
+        if jobs is not None:  # the side process only fills the gaps the timeline leaves
+            jobs.background()
         t_start, cpu_start = time.monotonic(), time.process_time()
         for k in sorted(groups):
             rig.run_until(k)
@@ -315,6 +323,8 @@ def run_inprocess(
         results["wall_s"] = time.monotonic() - t_start
         results["timeline_cpu_s"] = time.process_time() - cpu_start  # this process: all of it
     finally:
+        if jobs is not None:
+            jobs.foreground()
         frames = list(rig.logger.frames) if rig.logger else []
         statustexts = list(rig.gcs.statustexts) if rig.gcs else []
         rig.close()
@@ -325,16 +335,21 @@ def run_inprocess(
                       side=side)
 
 
-def can_log_by_node(log: Path) -> dict[int, list[str]]:
-    """``can.log`` as node ID (the CAN ID's low 4 bits) → that node's frames (``ID#data``) in
-    the order logged, without time stamps: every frame, and the order of everything to and
-    from each node, but neither the interleaving of different nodes nor the step a frame no
-    barrier waits for was logged at — both vary between multi-process runs (a node's frame
-    that the plant does not wait for races the plant's next frames to the logger)."""
-    out: dict[int, list[str]] = {}
+def can_log_by_node(log: Path) -> dict[int, dict[str, list[str]]]:
+    """``can.log`` as node ID (the CAN ID's low 4 bits) → sender (the DBC's: ``PLANT``,
+    ``SIM``, ``GATEWAY``, ``MCU``) → that sender's frames of that node (``ID#data``) in the
+    order logged, without time stamps: every frame, and the order of what each sender sent to
+    or from each node, but neither the interleaving of different nodes or senders nor the step
+    a frame no barrier waits for was logged at — both vary between multi-process runs (a
+    node's frame that the plant does not wait for, its NODE_STATUS, races the plant's next
+    frames to that node to the logger)."""
+    senders = {m.frame_id & ~0xF: (m.senders or ["?"])[0] for m in Codec().db.messages}
+    out: dict[int, dict[str, list[str]]] = {}
     for line in log.read_text().splitlines():
         frame = line.split()[2]
-        out.setdefault(int(frame.split("#")[0], 16) & 0xF, []).append(frame)
+        can_id = int(frame.split("#")[0], 16)
+        by_sender = out.setdefault(can_id & 0xF, {})
+        by_sender.setdefault(senders.get(can_id & ~0xF, "?"), []).append(frame)
     return out
 
 

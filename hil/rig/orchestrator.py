@@ -43,6 +43,7 @@ from hil.rig.finish import (
     write_run_inputs,
 )
 from hil.rig.gcs import LOCKSTEP_PATIENCE, GroundStation
+from hil.rig.hosting import host_groups, hosts_text, node_role, placement_dict, start_hosts
 from hil.rig.outputs import LoggedFrame, write_param_defs, write_timebase
 from hil.rig.placement import CpuPlan, plan_cpus
 from hil.rig.procs import ProcessGroup, start_timeout_s
@@ -106,6 +107,7 @@ class BusLogger:
         self.node_status: dict[int, tuple[int, int]] = {}
         self.sim_status: tuple[int, int] = (-1, -1)  # (state, step) of the last SIM_STATUS
         self._last_status_data = b""
+        self._stamp_step, self._stamp = -1, 0.0  # lockstep: the last step and its stamp, s
         self._cond = threading.Condition()
         self._thread = threading.Thread(target=self._run, name="bus-logger", daemon=True)
 
@@ -144,20 +146,24 @@ class BusLogger:
             if msg is None:
                 continue
             with self._cond:
+                status = False
                 while msg is not None:
-                    self._take(msg)
+                    status |= self.take(msg)
                     msg = recv(timeout=0.0)
+                if status:  # waiters run once the lock is released: one wake-up per batch
+                    self._cond.notify_all()
             if self.lockstep:
                 self._stop.wait(self.BATCH_PAUSE_S)
 
-    def take(self, msg: can.Message) -> None:
-        """Account for one frame received outside the thread (the in-process mode's bus
-        delivers each frame here; :meth:`start` is then never called)."""
-        with self._cond:
-            self._take(msg)
+    def take(self, msg: can.Message) -> bool:
+        """Account for one frame; True when it was a new ``SIM_STATUS`` (:attr:`sim_status`
+        changed: waiters to notify).
 
-    def _take(self, msg: can.Message) -> None:
-        """Account for one frame (the condition's lock is held)."""
+        The thread calls it with the condition's lock held (and notifies once per batch).
+        The in-process mode's bus delivers each frame here directly, in the one thread that
+        also reads what the logger keeps (:meth:`start` is then never called): no lock is
+        taken and no one waits on the condition (:meth:`stop_recording_at` of that thread
+        finds its answer at once)."""
         aid = msg.arbitration_id
         status = None
         if aid & ~0xF in self._seq_bases and len(msg.data) >= 2:
@@ -169,21 +175,28 @@ class BusLogger:
             status = (msg.data[0], self.step)
         elif aid & ~0xF == self._node_status_base and len(msg.data) >= 1:
             self.node_status[aid & 0xF] = (msg.data[0] & 0xF, msg.data[0] >> 4)
-        if status is not None and bytes(msg.data) == self._last_status_data:
-            return  # a paused plant's liveness repeat: keep the first only
         if status is not None:
-            self._last_status_data = bytes(msg.data)
+            data = bytes(msg.data)
+            if data == self._last_status_data:
+                return False  # a paused plant's liveness repeat: keep the first only
+            self._last_status_data = data
         if self.recording:
-            t = self.step * self.period_s if self.lockstep else (
-                0.0 if self._held else (time.monotonic_ns() - self._t0) / 1e9)
-            frame = LoggedFrame(round(t, 9), self.step, msg)
+            if self.lockstep:
+                step = self.step
+                if step != self._stamp_step:  # the stamp of a step, computed once per step
+                    self._stamp_step, self._stamp = step, round(step * self.period_s, 9)
+                t = self._stamp
+            else:
+                t = round(0.0 if self._held else (time.monotonic_ns() - self._t0) / 1e9, 9)
+            frame = LoggedFrame(t, self.step, msg)
             if self.keep:
                 self.frames.append(frame)
             if self.sink is not None:
                 self.sink(frame)
         if status is not None:
             self.sim_status = status
-            self._cond.notify_all()
+            return True
+        return False
 
     def stop_recording_at(self, step: int, timeout_s: float = 5.0) -> None:
         """Stop recording once this logger has seen the plant pause at ``step`` (so the log
@@ -216,6 +229,7 @@ class Rig:
         self.procs = ProcessGroup()
         self.relay: RelayProcess | HubProcess | MeshChannel | None = None
         self.placement = CpuPlan()
+        self.hosts: tuple[tuple[int, ...], ...] = ()  # node hosts' node IDs (hil.rig.hosting)
         self._saved_affinity: set[int] | None = None
         self.bus_conn = ""
         self.gateway_conn = ""
@@ -278,7 +292,12 @@ class Rig:
                                            *mode, "--record", str(out / "plant.csv")],
                                  out / "plant.log")
         self._place_chain(plant.pid)
+        self.hosts = host_groups(self.settings.hosts, [n.id for n in sc.nodes])
+        for pid in start_hosts(self.procs, sc, self.hosts, bus, out):  # several nodes each
+            self._place_chain(pid)
         for n in sc.nodes:
+            if node_role(self.hosts, n.id) != f"mcu{n.id}":
+                continue
             # lockstep: the plant-lost watchdog is wall-clock; 5 s rides out load stalls
             stats = ["--plant-timeout", repr(sc.plant_timeout_s)] if self.lockstep else [
                 "--stats", str(out / f"mcu{n.id}_pacing.json"),
@@ -311,12 +330,14 @@ class Rig:
                                    out / "gateway.log")
         if gateway.pid is not None:
             self.placement.place_rest(gateway.pid)
-        say(f"started plant, {len(sc.nodes)} node(s) and gateway; waiting for them")
+        say(f"started plant, {len(sc.nodes)} node(s) and gateway{hosts_text(self.hosts)}; "
+            "waiting for them")
         self.procs.wait_output("plant", "plant ")
         say(f"plant up ({sc.plant_model})")
         for n in sc.nodes:
-            self.procs.wait_output(f"mcu{n.id}", "mcu ")
-            say(f"node {n.id} up ({n.firmware})")
+            role = node_role(self.hosts, n.id)
+            self.procs.wait_output(role, f"mcu {n.firmware} node {n.id} on ")
+            say(f"node {n.id} up ({n.firmware}{'' if role == f'mcu{n.id}' else ', in ' + role})")
         self.procs.wait_output("gateway", "gateway:")
         say(f"gateway up (MAVLink {mav})")
         if with_gcs:
@@ -535,6 +556,8 @@ def run_scenario(
     try:
         results["bus"] = rig.bus_conn
         results["cpu_placement"] = rig.placement.as_dict()
+        results["node_placement"] = placement_dict(settings.hosts, rig.hosts,
+                                                   [n.id for n in sc.nodes])
         results["mavlink"] = rig.gateway_conn
         assert rig.logger is not None and rig.gcs is not None
         results["params"] = rig.gcs.fetch_params()
@@ -542,6 +565,8 @@ def run_scenario(
             stage(f"{len(results['params'])} parameters fetched; timeline running")
         # real time: the t = 0 actions (parameters, arming) run with the plant held at its
         # initial state, as lockstep runs them; the plant's clock starts after them
+        if jobs is not None:  # the side process only fills the gaps the rig leaves
+            jobs.background()
         rig.start_recording(hold=not lockstep)
         results["clock"] = "simulated" if lockstep else "monotonic"
         t_start = time.monotonic()
@@ -573,6 +598,8 @@ def run_scenario(
                 _sleep_until(t_start + sc.duration_s)
         results["wall_s"] = time.monotonic() - t_start
     finally:
+        if jobs is not None:
+            jobs.foreground()
         frames = list(rig.logger.frames) if rig.logger else []
         statustexts = list(rig.gcs.statustexts) if rig.gcs else []
         # frames the logger's bus lost (a full FIFO: a starved logger thread), where the bus
