@@ -152,6 +152,24 @@ def test_node_process_loads_no_numpy_nor_design_libraries(
     assert sorted(names & NODE_HEAVY) == [], firmware
 
 
+def test_node_host_of_every_firmware_loads_no_numpy(warm_node_env: dict[str, str],
+                                                     tmp_path: Path) -> None:
+    """``hil mcu-host`` serving every shipped firmware at once imports none of them either."""
+    from controllers.cache import cache_dir
+
+    if cache_dir() is None:
+        pytest.skip("HILGATE_DESIGN_CACHE=off: the CMG and UGV firmware design at start")
+    args = ["-m", "hil.cli", "mcu-host", "--bus",
+            f"hilmesh:startup_host?runtime_dir={tmp_path}"]
+    for node, fw in enumerate(_shipped_firmwares(), start=1):
+        args += ["--node", f"{fw}:{node}"]
+        if fw == "pq_fc":
+            args += ["--options", f"{node}={json.dumps({'esc_nodes': [14, 15]})}"]
+    names = imported_before_ready(args, tmp_path / "importtime.log", warm_node_env)
+    assert {"firmware_sim", "can"} <= names, "the import log was not read"
+    assert sorted(names & NODE_HEAVY) == []
+
+
 def test_the_process_probe_can_fail(tmp_path: Path) -> None:
     names = imported_before_ready(["-c", "import numpy, sys; print('ready', flush=True)"],
                                   tmp_path / "importtime.log")
