@@ -8,7 +8,7 @@
   (its frames built by ``_frame``) against the bit plan written out, on random payloads.
 * Bad frames (wrong length, unknown ID, a changed encoded frame) are still counted and dropped
   by the node, the plant and the gateway.
-* :class:`hil.rig.orchestrator.BusLogger`: the in-process ``take`` (no lock) and the thread
+* :class:`hil.rig.buslogger.BusLogger`: the in-process ``take`` (no lock) and the thread
   (one notify per batch) record the same frames and stamps; ``stop_recording_at`` still wakes.
 * The motor plant's RK4 with the derivative inlined against the stage-by-stage form, bit for
   bit.
@@ -38,7 +38,7 @@ from hil.protocol.codec import (
     _fast_plan,
     load_database,
 )
-from hil.rig.orchestrator import BusLogger
+from hil.rig.buslogger import BusLogger
 from rigs.os4.motor import MotorParams, OS4MotorPlant, motor_derivative
 
 CODEC = Codec()

@@ -13,7 +13,7 @@ The same objects the processes run, built the same way, in one thread:
 * the ground station: the real :class:`hil.rig.gcs.GroundStation`, speaking MAVLink to that
   service over a loopback UDP link and serving the gateway (drain CAN, poll MAVLink) before
   each of its receives, so each answer is there when it looks;
-* the orchestrator's CAN logger (:class:`hil.rig.orchestrator.BusLogger`, fed frame by frame)
+* the orchestrator's CAN logger (:class:`hil.rig.buslogger.BusLogger`, fed frame by frame)
   and its ``SIM_CONTROL`` frames.
 
 The bus is :class:`hil.bus.ordered.OrderedBus`: one queue, each frame delivered to every other
