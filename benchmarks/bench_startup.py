@@ -24,7 +24,6 @@ import json
 import os
 import platform
 import select
-import signal
 import subprocess
 import sys
 import time
@@ -36,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hil.bench.report import cpu_model, emit_json, source_trees  # noqa: E402
+from hil.lifeline import stop_process  # noqa: E402
 
 #: firmware -> (node id, --options JSON or None): what a lone process needs to build
 FIRMWARE_ARGS: dict[str, tuple[int, str | None]] = {
@@ -73,13 +73,7 @@ def time_to_ready(tree: Path, args: list[str], timeout_s: float = 60.0
         rss = peak_rss_mb(proc.pid) if line else None
         return (took if line else None), rss
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc, 10.0)
 
 
 def sidejobs_preload(tree: Path) -> float:

@@ -11,12 +11,13 @@ from __future__ import annotations
 import json
 import os
 import select
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from hil.lifeline import stop_process
 
 HEAVY = ("control", "scipy", "matplotlib", "sympy", "slycot", "dask", "distributed", "pyarrow")
 
@@ -103,13 +104,7 @@ def imported_before_ready(args: list[str], log: Path, env: dict[str, str] | None
             line = proc.stdout.readline() if ready else b""
             assert line, f"{args}: no ready line within {timeout_s} s (stderr in {log})"
         finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process(proc, 20)
     # stderr was written while running: the lines up to the ready line are all there, and a
     # module imported after it (at the stop) can only add names, never hide one
     names = set()
