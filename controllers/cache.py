@@ -15,15 +15,11 @@ data, not code.
 Location: ``$HILGATE_DESIGN_CACHE``, else ``$XDG_CACHE_HOME/hilgate/designs``, else
 ``~/.cache/hilgate/designs``. ``HILGATE_DESIGN_CACHE=off`` disables it (always rebuild).
 
-``HILGATE_DESIGN_BLAS_THREADS=N`` runs a build with N BLAS threads (``threadpoolctl``);
-unset, it is 1. A build's floating-point reductions depend on the thread count (a UGV design
-built with one thread differed from the two-thread one on the 2-vCPU machine, 2026-12-17), and
-OpenBLAS's own count follows each process's CPU affinity: without a fixed count, a node pinned
-to one CPU and the run process on two would build different designs of the same inputs. The
-count is part of the key. ``0`` leaves the libraries' own count (then the CPUs, the affinity and
-the thread variables are the key's); a cold UGV build with one thread took the same CPU and
-2.3 s more wall than with two (``benchmarks/bench_design_threads.py``, 2026-12-17, load ~2;
-docs/benchmarks.md).
+``HILGATE_DESIGN_BLAS_THREADS=N`` runs a build with N BLAS threads (``threadpoolctl``; for
+machines that build designs in several processes at once); unset or ``0`` leaves the libraries'
+own count. Not limited by default: on the 2-vCPU machine a cold UGV build took the same CPU
+with one thread and 2.3 s more wall (``benchmarks/bench_design_threads.py``, 2026-12-17, load
+~2; docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -135,11 +131,11 @@ def cached_design(name: str, inputs: Mapping[str, Any], modules: Iterable[str],
 
 
 def _blas_limit() -> int:
-    """``$HILGATE_DESIGN_BLAS_THREADS``, 1 when unset (0: no limit).
+    """``$HILGATE_DESIGN_BLAS_THREADS`` (0: unset, no limit).
 
     :raises ConfigError: the variable is not a count >= 0.
     """
-    raw = os.environ.get("HILGATE_DESIGN_BLAS_THREADS", "1").strip()
+    raw = os.environ.get("HILGATE_DESIGN_BLAS_THREADS", "0").strip()
     try:
         n = int(raw)
         if n < 0:
@@ -151,10 +147,11 @@ def _blas_limit() -> int:
 
 
 def _blas_setting() -> dict[str, Any]:
-    """What sets the BLAS thread count of a build, for the key (see the module doc): an entry
-    built with another count is another key, never served. The limit (1 unless set); with
-    ``0``, what the libraries read to choose their own count (the CPUs, the affinity, the
-    thread variables), read without importing them."""
+    """What sets the BLAS thread count of a build, for the key: a build's floating-point
+    reductions depend on it (a UGV design built with one thread differed from the two-thread
+    one on the 2-vCPU machine, 2026-12-17), so an entry built with another count is another
+    key, never served. The limit when one is set; else what the libraries read to choose
+    their own count (the CPUs, the thread variables), read without importing them."""
     n = _blas_limit()
     if n:
         return {"threads": n}
@@ -166,7 +163,7 @@ def _blas_setting() -> dict[str, Any]:
 
 def blas_threads() -> AbstractContextManager[object]:
     """A context limiting the BLAS thread pools to ``$HILGATE_DESIGN_BLAS_THREADS`` while a
-    design is built (1 when unset; ``0``: no limit).
+    design is built (unset or ``0``: no limit).
 
     :raises ConfigError: the variable is not a count >= 0.
     """

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -118,9 +117,7 @@ def test_cmg_node_program_is_the_realization_bit_for_bit(cache: Path) -> None:
 def test_an_entry_built_with_another_blas_thread_count_is_not_served(
         monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """The thread count changes a build's floating-point reductions (a UGV design differed):
-    it is part of the key, so each setting gets its own entry and its own hits; unset is one
-    thread, whatever the process's CPUs (a node pinned to one CPU and the run process on two
-    get the same entry); with no limit the CPUs are the key's."""
+    the count is part of the key, so each setting gets its own entry and its own hits."""
     monkeypatch.setenv("HILGATE_DESIGN_CACHE", str(tmp_path))
     monkeypatch.delenv("HILGATE_DESIGN_BLAS_THREADS", raising=False)
     builds: list[str] = []
@@ -131,31 +128,22 @@ def test_an_entry_built_with_another_blas_thread_count_is_not_served(
             return tag
         return run
 
-    assert cached_design("t", {}, MODS, build("one")).payload == "one"
+    assert cached_design("t", {}, MODS, build("own")).payload == "own"
     monkeypatch.setenv("HILGATE_DESIGN_BLAS_THREADS", "1")
-    assert cached_design("t", {}, MODS, build("again")).payload == "one"  # unset is 1
-    monkeypatch.setenv("HILGATE_DESIGN_BLAS_THREADS", "2")
-    two = cached_design("t", {}, MODS, build("two"))
-    assert (two.status, two.payload) == ("built", "two")  # not the other count's entry
+    one = cached_design("t", {}, MODS, build("one"))
+    assert (one.status, one.payload) == ("built", "one")  # not the other count's entry
     assert cached_design("t", {}, MODS, build("again")).status == "hit"
     monkeypatch.delenv("HILGATE_DESIGN_BLAS_THREADS")
-    cpus = os.sched_getaffinity(0)
-    try:
-        os.sched_setaffinity(0, {min(cpus)})  # as a node pinned to one CPU
-        pinned = cached_design("t", {}, MODS, build("again"))
-    finally:
-        os.sched_setaffinity(0, cpus)
-    assert (pinned.status, pinned.payload) == ("hit", "one")
-    monkeypatch.setenv("HILGATE_DESIGN_BLAS_THREADS", "0")
-    assert cached_design("t", {}, MODS, build("own")).payload == "own"
-    assert builds == ["one", "two", "own"]
-    assert len(list(tmp_path.glob("t-*.json"))) == 3
+    own = cached_design("t", {}, MODS, build("again"))
+    assert (own.status, own.payload) == ("hit", "own")
+    assert builds == ["own", "one"]
+    assert len(list(tmp_path.glob("t-*.json"))) == 2
 
 
 def test_blas_threads_of_a_build(monkeypatch: pytest.MonkeyPatch) -> None:
-    """With ``HILGATE_DESIGN_BLAS_THREADS=1`` (and unset) the build sees every BLAS pool
-    (numpy's and scipy's) at one thread, and afterwards they are back at their own counts;
-    ``0`` leaves them alone; a bad value is one ConfigError."""
+    """With ``HILGATE_DESIGN_BLAS_THREADS=1`` the build sees every BLAS pool (numpy's and
+    scipy's) at one thread, and afterwards they are back at their own counts; unset or ``0``
+    leaves them alone; a bad value is one ConfigError."""
     from threadpoolctl import threadpool_info
 
     from controllers.cache import blas_threads
@@ -179,13 +167,13 @@ def test_blas_threads_of_a_build(monkeypatch: pytest.MonkeyPatch) -> None:
     cached_design("t", {}, MODS, build)
     assert len(seen[0]) >= len(before) and set(seen[0]) == {1}
     assert set(blas()) == set(before)  # every pool back to its own count
-    monkeypatch.delenv("HILGATE_DESIGN_BLAS_THREADS")
-    with blas_threads():
-        assert set(blas()) == {1}  # unset: one thread
-    assert set(blas()) == set(before)
-    monkeypatch.setenv("HILGATE_DESIGN_BLAS_THREADS", "0")
-    with blas_threads():
-        assert set(blas()) == set(before)
+    for value in (None, "0"):
+        if value is None:
+            monkeypatch.delenv("HILGATE_DESIGN_BLAS_THREADS")
+        else:
+            monkeypatch.setenv("HILGATE_DESIGN_BLAS_THREADS", value)
+        with blas_threads():
+            assert set(blas()) == set(before)
     monkeypatch.setenv("HILGATE_DESIGN_BLAS_THREADS", "two")
     with pytest.raises(ConfigError, match="HILGATE_DESIGN_BLAS_THREADS"):
         cached_design("t", {}, MODS, lambda: 1)
