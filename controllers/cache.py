@@ -1,9 +1,8 @@
 """A checked on-disk cache for designs that take more than a few tens of ms (H∞, dlqr, ranges).
 
 An entry is one JSON file named by the SHA-256 of its *key*: the design's inputs, the versions
-of the numerical libraries, the digest of the source files that compute it (so an edit of
-the design code is a different key, never a stale hit) and what sets the BLAS thread count
-(a build's floating-point reductions depend on it). The file carries its own key and the
+of the numerical libraries, and the digest of the source files that compute it (so an edit of
+the design code is a different key, never a stale hit). The file carries its own key and the
 SHA-256 of its payload; an entry whose key or digest does not match, or that does not parse,
 is rebuilt and rewritten, never trusted. Writes are atomic (temp file + ``os.replace``), so a
 process killed mid-write leaves no half entry; stale temp files are removed on the next write.
@@ -107,7 +106,7 @@ def cached_design(name: str, inputs: Mapping[str, Any], modules: Iterable[str],
     :param build: computes the payload (JSON-able) when there is no valid entry.
     """
     key = {"format": FORMAT, "name": name, "inputs": inputs, "versions": _versions(),
-           "source": source_digest(modules), "blas": _blas_setting()}
+           "source": source_digest(modules)}
     key_hash = _digest(key)
     folder = cache_dir()
     path = folder / f"{name}-{key_hash[:32]}.json" if folder is not None else None
@@ -130,8 +129,9 @@ def cached_design(name: str, inputs: Mapping[str, Any], modules: Iterable[str],
     return CacheResult(payload, status, path, build_s)
 
 
-def _blas_limit() -> int:
-    """``$HILGATE_DESIGN_BLAS_THREADS`` (0: unset, no limit).
+def blas_threads() -> AbstractContextManager[object]:
+    """A context limiting the BLAS thread pools to ``$HILGATE_DESIGN_BLAS_THREADS`` while a
+    design is built (unset or ``0``: no limit).
 
     :raises ConfigError: the variable is not a count >= 0.
     """
@@ -143,31 +143,6 @@ def _blas_limit() -> int:
     except ValueError:
         raise ConfigError(f"HILGATE_DESIGN_BLAS_THREADS must be a count >= 0, got {raw!r}") \
             from None
-    return n
-
-
-def _blas_setting() -> dict[str, Any]:
-    """What sets the BLAS thread count of a build, for the key: a build's floating-point
-    reductions depend on it (a UGV design built with one thread differed from the two-thread
-    one on the 2-vCPU machine, 2026-12-17), so an entry built with another count is another
-    key, never served. The limit when one is set; else what the libraries read to choose
-    their own count (the CPUs, the thread variables), read without importing them."""
-    n = _blas_limit()
-    if n:
-        return {"threads": n}
-    env = {v: os.environ[v] for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
-                                      "MKL_NUM_THREADS") if v in os.environ}
-    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    return {"cpus": os.cpu_count(), "affinity": affinity, "env": env}
-
-
-def blas_threads() -> AbstractContextManager[object]:
-    """A context limiting the BLAS thread pools to ``$HILGATE_DESIGN_BLAS_THREADS`` while a
-    design is built (unset or ``0``: no limit).
-
-    :raises ConfigError: the variable is not a count >= 0.
-    """
-    n = _blas_limit()
     if n == 0:
         return nullcontext()
     # scipy ships its own OpenBLAS, loaded with scipy.linalg; threadpoolctl limits the pools

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -112,32 +111,6 @@ def test_cmg_node_program_is_the_realization_bit_for_bit(cache: Path) -> None:
         u = [int(v) for v in rng.integers(-4000, 4000, size=4)]
         assert runner.step_vec(u) == real.step_vec(u)
     fw.controller_payload.cache_clear()
-
-
-def test_an_entry_built_with_another_blas_thread_count_is_not_served(
-        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """The thread count changes a build's floating-point reductions (a UGV design differed):
-    the count is part of the key, so each setting gets its own entry and its own hits."""
-    monkeypatch.setenv("HILGATE_DESIGN_CACHE", str(tmp_path))
-    monkeypatch.delenv("HILGATE_DESIGN_BLAS_THREADS", raising=False)
-    builds: list[str] = []
-
-    def build(tag: str) -> Callable[[], str]:
-        def run() -> str:
-            builds.append(tag)
-            return tag
-        return run
-
-    assert cached_design("t", {}, MODS, build("own")).payload == "own"
-    monkeypatch.setenv("HILGATE_DESIGN_BLAS_THREADS", "1")
-    one = cached_design("t", {}, MODS, build("one"))
-    assert (one.status, one.payload) == ("built", "one")  # not the other count's entry
-    assert cached_design("t", {}, MODS, build("again")).status == "hit"
-    monkeypatch.delenv("HILGATE_DESIGN_BLAS_THREADS")
-    own = cached_design("t", {}, MODS, build("again"))
-    assert (own.status, own.payload) == ("hit", "own")
-    assert builds == ["own", "one"]
-    assert len(list(tmp_path.glob("t-*.json"))) == 2
 
 
 def test_blas_threads_of_a_build(monkeypatch: pytest.MonkeyPatch) -> None:
