@@ -124,6 +124,10 @@ def make_node(
         raise ConfigError(f"firmware {firmware}: {exc}") from exc
 
 
+class _Interrupted(Exception):
+    """Raised by :meth:`NodeRunner.interrupt` into the lockstep loop's receive."""
+
+
 @dataclass
 class RunStats:
     """Real-time pacing figures of one run (ns): lateness in a fixed-size histogram (memory
@@ -182,6 +186,7 @@ class NodeRunner:
         self._stats_every_ns = int(stats_every_s * 1e9)
         self._next_stats = time.monotonic_ns() + self._stats_every_ns
         self._stop = False
+        self._idle = False  # lockstep: the loop is in its receive (:meth:`interrupt`)
         #: False once the run is over (the stats file then says ``"final": true``)
         self.running = True
         #: True once the loop ended because the parent process died
@@ -288,8 +293,29 @@ class NodeRunner:
         self.start_lockstep()
         recv = self.bus.recv
         while not self.stopping():
-            self.lockstep_poll(recv(timeout=LOCKSTEP_POLL_S))
+            try:
+                self._idle = True  # only this receive may be cut short (:meth:`interrupt`)
+                msg = recv(timeout=LOCKSTEP_POLL_S)
+                self._idle = False
+            except _Interrupted:
+                break
+            except BaseException:
+                self._idle = False
+                raise
+            self.lockstep_poll(msg)
         return self.stats
+
+    def interrupt(self) -> None:
+        """From a signal handler in the loop's thread: :meth:`stop`, and when the loop is
+        waiting for a frame, end that wait now rather than at its timeout (lockstep: up to
+        :data:`LOCKSTEP_POLL_S`, 50 ms of every rig's stop). A Python signal handler runs in
+        the main thread between bytecodes, so a raise lands in the receive call and never in
+        the middle of a tick; a frame the interrupted receive had read is dropped, as the
+        loop ends anyway."""
+        self._stop = True
+        if self._idle:
+            self._idle = False
+            raise _Interrupted
 
     def stopping(self) -> bool:
         """True once asked to stop (:meth:`stop`, a signal) or the parent process is gone."""
@@ -427,7 +453,7 @@ def main_node(
                         on_stats=write_stats if stats_path is not None else None)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
-        runner.stop()
+        runner.interrupt()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)

@@ -19,15 +19,18 @@ mechanisms, because each alone has a hole:
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
+import select
 import signal
 import subprocess
 import sys
 import time
 from collections.abc import Callable
 
-__all__ = ["PARENT_ENV", "ParentWatch", "child_env", "pdeathsig_preexec", "stop_process"]
+__all__ = ["PARENT_ENV", "ParentWatch", "child_env", "pdeathsig_preexec", "stop_process",
+           "wait_exit"]
 
 #: Environment variable naming the PID the child must outlive no longer than a poll period.
 PARENT_ENV = "HIL_PARENT_PID"
@@ -109,9 +112,40 @@ def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0, *,
     if proc.poll() is None:
         if not signalled:
             proc.terminate()
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
+        if wait_exit(proc, timeout_s) is None:
             proc.kill()
             proc.wait()
     return proc.returncode
+
+
+def wait_exit(proc: subprocess.Popen[bytes], timeout_s: float) -> int | None:
+    """Wait up to ``timeout_s`` (s, monotonic) for our child ``proc`` to exit; its exit code,
+    or None when it still runs.
+
+    :meth:`subprocess.Popen.wait` with a timeout polls: it sleeps 0.5 ms, then twice as long
+    each time up to 50 ms, so it notices an exit up to 50 ms late (a rig's stop waits on
+    three or four children in turn). Here the wait is on the child's pidfd (Linux >= 5.3),
+    which becomes readable the moment the child exits; elsewhere it falls back to
+    :meth:`~subprocess.Popen.wait`.
+    """
+    code = proc.poll()
+    if code is not None:
+        return code
+    pidfd_open = getattr(os, "pidfd_open", None)
+    fd = -1
+    if pidfd_open is not None:
+        with contextlib.suppress(OSError):  # ENOSYS (old kernel), EMFILE
+            fd = pidfd_open(proc.pid)
+    if fd < 0:
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+    try:
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            if select.select([fd], [], [], left)[0]:
+                break
+    finally:
+        os.close(fd)
+    return proc.poll()

@@ -178,7 +178,7 @@ def test_run_figures_drawn_by_the_child_equal_hil_reports_inline_ones(tmp_path: 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["os4_recovery_pd", "ugv_tri_rotor_rfl", "cmg_ecp750",
-                                      "planar_quad_payload"])
+                                      "planar_quad_payload", "os4_motor_step"])
 def test_prepared_references_equal_the_inline_ones(scenario: str, tmp_path: Path) -> None:
     """The float references and twins the second process computed while the timeline ran
     (the analysis modules' ``prepare``) give the metrics and figures that ``hil report``
@@ -219,6 +219,8 @@ def test_prepared_references_equal_the_inline_ones(scenario: str, tmp_path: Path
         assert prep["duration_s"] == last_t + sc.period_s
     elif "duration_s" in prep:  # planar quadrotor: the record's last t
         assert prep["duration_s"] == last_t
+    elif sc.plant_model == "os4_motor":  # the reference of the scenario's node, whole timeline
+        assert prep == {"ref": (sc, sc.nodes[0].id)}
     else:  # CMG, UGV: the steps the analysis uses
         assert prep["steps"] == min(len(rows), sc.steps)
 

@@ -84,10 +84,14 @@ class BusLogger:
     #: hilmesh FIFO holds ~30,000 frames); real time never pauses.
     BATCH_PAUSE_S = 0.001
 
+    #: The thread's receive timeout, s: how late it notices :meth:`close` (100 idle wake-ups
+    #: a second cost nothing measurable; at 50 ms they were 35 ms of every run's stop).
+    POLL_S = 0.01
+
     def _run(self) -> None:
         recv = self.bus.recv
         while not self._stop.is_set():
-            msg = recv(timeout=0.05)
+            msg = recv(timeout=self.POLL_S)
             if msg is None:
                 continue
             with self._cond:

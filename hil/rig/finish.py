@@ -59,12 +59,17 @@ def finish_run(sc: Scenario, out: Path, frames: list[LoggedFrame], results: dict
     :param side: what :func:`start_side_jobs` already sent it (``RunContext.prepared``).
     """
     runner: JobRunner = jobs if jobs is not None else InlineJobs()
-    write_can_log(out / "can.log", frames)
     if not side.rig_dbc:
         runner.call(write_rig_dbc, sc, out / "rig.dbc")
     write_run_inputs(sc, out, results)
-    metrics = analyzer_for(sc.plant_model).analyze(
-        RunContext(sc, frames, out, results, lockstep, jobs=runner, prepared=side.prepared))
+    # the analysis first: it hands the figures to the second process, which draws them while
+    # this one writes can.log (the analysis reads the frames, not the file); can.log is
+    # written even when the analysis fails
+    try:
+        metrics = analyzer_for(sc.plant_model).analyze(
+            RunContext(sc, frames, out, results, lockstep, jobs=runner, prepared=side.prepared))
+    finally:
+        write_can_log(out / "can.log", frames)
     metrics["run"] = {k: v for k, v in results.items() if k != "params"}
     metrics["run"]["frames_logged"] = len(frames)
     metrics["run"]["total_wall_s"] = time.monotonic() - wall0

@@ -59,6 +59,10 @@ __all__ = ["BusLogger", "Rig", "RunResult", "SideStart", "finish_run", "run_scen
 log = logging.getLogger(__name__)
 
 
+#: longest wait for the plant to end on SIM_CONTROL STOP before it is sent SIGTERM, s
+PLANT_STOP_S = 0.5
+
+
 def default_bus() -> str:
     """``socketcan:vcan0`` when the kernel has it, else ``mesh`` (a fresh hilmesh channel)."""
     return "socketcan:vcan0" if Path("/sys/class/net/vcan0").exists() else "mesh"
@@ -301,6 +305,7 @@ class Rig:
     def close(self) -> dict[str, int | None]:
         """Stop the plant, every process and the relay; idempotent."""
         codes: dict[str, int | None] = {}
+        told_plant = False
         try:
             if self.gcs is not None:
                 self.gcs.close()
@@ -312,8 +317,14 @@ class Rig:
             if self.ctl is not None:
                 with contextlib.suppress(can.CanError, OSError):
                     self.sim(SimCommand.STOP)
+                    told_plant = True
         finally:
-            time.sleep(0.05)
+            # the plant ends on STOP by itself (its plant.csv closed): wait for that, not a
+            # fixed pause; a plant that did not hear it gets SIGTERM below
+            if told_plant:
+                self.procs.wait_exit("plant", PLANT_STOP_S)
+            else:
+                time.sleep(0.05)
             codes.update(self.procs.stop_all())
             if self.logger is not None:
                 self.logger.close()

@@ -17,7 +17,7 @@ from pathlib import Path
 from types import TracebackType
 
 from hil.errors import ProcessError
-from hil.lifeline import child_env, pdeathsig_preexec, stop_process
+from hil.lifeline import child_env, pdeathsig_preexec, stop_process, wait_exit
 
 __all__ = ["ManagedProcess", "ProcessGroup", "start_timeout_s", "stop_process"]
 
@@ -135,6 +135,12 @@ class ProcessGroup:
                 p.kill(signal.SIGTERM)
                 told.add(p.role)
         return {p.role: p.stop(timeout_s, signalled=p.role in told) for p in order}
+
+    def wait_exit(self, role: str, timeout_s: float) -> int | None:
+        """Wait up to ``timeout_s`` (s) for ``role`` to exit by itself; its exit code, or None
+        while it runs or when no child has that role (see :func:`hil.lifeline.wait_exit`)."""
+        p = next((p for p in self.procs if p.role == role), None)
+        return None if p is None or p.proc is None else wait_exit(p.proc, timeout_s)
 
     def wait_output(self, role: str, text: str, timeout_s: float | None = None) -> None:
         """Wait until ``role``'s log contains ``text`` (default wait :func:`start_timeout_s`).

@@ -44,7 +44,7 @@ from types import TracebackType
 from typing import IO, Any
 
 from hil.errors import ProcessError
-from hil.lifeline import child_env, pdeathsig_preexec
+from hil.lifeline import child_env, pdeathsig_preexec, wait_exit
 
 __all__ = ["SideJobs", "SideResult", "function_ref", "main"]
 
@@ -288,12 +288,9 @@ class SideJobs:
                 if not p.wanted:
                     errors.append(str(exc))
         proc = self._proc
-        if proc is not None:
-            try:
-                proc.wait(self._timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        if proc is not None and wait_exit(proc, self._timeout_s) is None:
+            proc.kill()
+            proc.wait()
         if errors:
             raise ProcessError("; ".join(errors))
 
@@ -363,5 +360,15 @@ def main() -> int:
     return 0
 
 
+def _exit_now(code: int) -> None:
+    """End the child without the interpreter's teardown of matplotlib's modules (0.1-0.2 s of
+    the command's wall on the 2-vCPU machine, 2026-12-17, after the last answer): every job
+    closed its files before answering, and the answers are flushed."""
+    for stream in (sys.stdout, sys.stderr, sys.__stdout__):
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            stream.flush()  # type: ignore[union-attr]
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _exit_now(main())

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from hil.analysis import RunContext
+from hil.analysis import JobRunner, RunContext
 from hil.rig.outputs import build_timeseries, evaluate, write_report_png, write_timeseries_csv
 
 __all__ = ["CHECKS", "analyze"]
@@ -17,6 +17,16 @@ CHECKS = {
     "vs_reference_rms_counts": "largest RMS difference from the float reference, counts/tick",
     "param_readback": "1: every param_set must read back over CAN",
 }
+
+
+def prepare(sc: Any, jobs: JobRunner) -> dict[str, Any]:
+    """Submit the float reference of a lockstep run (it depends on the scenario alone: the
+    setpoints land at the steps the timeline names), so ``hil run``'s second process computes
+    it while the timeline runs (0.08 s of the command's critical path, 2-vCPU EPYC,
+    2026-12-17)."""
+    from rigs.os4.reference import motor_reference
+
+    return {"ref": jobs.submit(motor_reference, sc, sc.nodes[0].id)}
 
 
 def analyze(ctx: RunContext) -> dict[str, Any]:
@@ -35,7 +45,11 @@ def analyze(ctx: RunContext) -> dict[str, Any]:
         sp = ts["setpoint"]
         schedule = [(int(ts["step"][i]), int(sp[i])) for i in range(len(sp))
                     if i == 0 or sp[i] != sp[i - 1]]
-    ref = motor_reference(sc, node, schedule=schedule)
+    prep = ctx.prepared
+    if ctx.lockstep and isinstance(prep, dict) and "ref" in prep:
+        ref = prep["ref"].result()
+    else:
+        ref = motor_reference(sc, node, schedule=schedule)
     readback = None
     if "param_set" in results:
         readback = all(abs(v["read_back"] - v["requested"]) <= 2.0 ** -9 * max(1, abs(
