@@ -54,7 +54,7 @@ class SimClock:
         self.period_us = 0  # unknown until the first SIM_STATUS
         self._status_id = codec.frame_id("SIM_STATUS", 0)
         self._seq_bases: set[int] = set()
-        for m in codec.db.messages:
+        for m in codec.messages:
             sig = next((s for s in m.signals if s.name == "seq"), None)
             if "PLANT" in (m.senders or []) and sig is not None and sig.start == 0 \
                     and sig.length == 16 and not m.is_extended_frame:

@@ -166,7 +166,7 @@ def test_plain_decode_reads_what_the_bit_plan_reads(msg: Any) -> None:
 
 
 def test_exact_plans() -> None:
-    assert all(CODEC._enc[m.name][4] is CODEC.db for m in MESSAGES)  # the shipped DBC: all
+    assert all(CODEC._enc[m.name][4] is CODEC.token for m in MESSAGES)  # the shipped DBC: all
 
     def fast(*sigs: tuple[str, int, int, bool, int, int]) -> Any:
         return tuple(sigs)

@@ -11,6 +11,11 @@ IDs are not the protocol's (``BadReason.EXTENDED_ID``). Decoding never raises on
 that cannot be understood comes back as a :class:`BadFrame` value with the reason, so callers
 count and drop it, as pymavlink's robust parser returns ``MAVLink_bad_data``.
 
+What the codec reads of the DBC files comes from :func:`hil.protocol.summary.protocol_summary`
+(a checked cache entry, so a process starts without importing cantools); cantools is loaded
+where a message needs it (one its bit plan does not cover, an exact refusal) or when
+:attr:`Codec.db` is read.
+
 A frame made by :meth:`Codec.encode` is an :class:`EncodedMessage`: it remembers the signals it
 was made from, so decoding it again in the same process (the in-process rig hands one object to
 every member of its bus) returns the :class:`Frame` without reading the bits, once the message
@@ -20,18 +25,26 @@ is checked to be still what was encoded (see :class:`EncodedMessage`).
 from __future__ import annotations
 
 import enum
-import importlib.resources
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from functools import cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
-import cantools
-import cantools.database
 
 from hil.errors import ProtocolError
-from hil.registry import rig_files
+from hil.protocol.summary import (
+    MessageInfo,
+    PlanSignal,
+    ProtocolSummary,
+    bit_plan,
+    exact,
+    load_database,
+    protocol_summary,
+    summarize,
+)
+
+if TYPE_CHECKING:
+    import cantools.database
 
 __all__ = [
     "NODE_MASK",
@@ -40,6 +53,7 @@ __all__ = [
     "Codec",
     "EncodedMessage",
     "Frame",
+    "MessageInfo",
     "load_database",
 ]
 
@@ -96,63 +110,12 @@ class BadFrame:
     detail: str = ""
 
 
-@cache
-def load_database() -> cantools.database.can.Database:
-    """The protocol: ``hilgate.dbc`` (core frames) merged with the ``*.dbc`` of every rig (one
-    file per frame family: ``rigs/cmg/cmg.dbc``, ``rigs/os4/os4.dbc``...), loaded once.
-
-    :raises ProtocolError: two files define the same frame ID or name.
-    """
-    core = importlib.resources.files("hil.protocol").joinpath("hilgate.dbc")
-    db = cantools.database.can.Database(strict=True)
-    for name, res in [("hilgate.dbc", core), *rig_files(".dbc")]:
-        text = res.read_text("utf-8")
-        try:
-            part = cantools.database.load_string(text, database_format="dbc", strict=True)
-        except Exception as exc:  # cantools raises several unrelated types on a bad file
-            raise ProtocolError(f"{name}: {exc}") from exc
-        assert isinstance(part, cantools.database.can.Database)
-        clash = {m.frame_id for m in part.messages} & {m.frame_id for m in db.messages} or \
-            {m.name for m in part.messages} & {m.name for m in db.messages}
-        if clash:
-            raise ProtocolError(f"{name} redefines frames already defined: {sorted(clash)}")
-        # what ``Database.add_dbc_string`` does, without parsing the text a second time
-        db.messages.extend(part.messages)
-        db.nodes[:] = part.nodes
-        db.buses[:] = part.buses
-        db.version = part.version
-        db.dbc = part.dbc
-    db.refresh()
-    return db
-
-
-# A signal of the bit plan: name, start bit, length, signed, raw minimum, raw maximum.
-_PlanSignal = tuple[str, int, int, bool, int, int]
+_PlanSignal = PlanSignal
+_bit_plan = bit_plan  # moved to hil.protocol.summary (the cache stores the plans)
+_exact = exact
 # What the hot loops read of it (:func:`_fast_plan`): name, start bit, mask = 2^length - 1,
 # sign bit (2^(length - 1) when signed, else 0), raw minimum, raw maximum.
 _FastSignal = tuple[str, int, int, int, int, int]
-
-
-def _bit_plan(msg: Any) -> tuple[_PlanSignal, ...] | None:
-    """The shift-and-mask plan of a DBC message, or None when cantools must do it.
-
-    Why by hand: cantools' checked ``encode`` costs about 5 µs per frame here and its decode
-    2 µs; a lockstep step moves several frames through each process, so that was a tenth of the
-    step budget. The plan covers what the shipped protocol uses — little-endian integer
-    signals, factor 1, offset 0, no multiplexing — and gives the same bytes and the same
-    refusals (a test compares both on every frame); any other message keeps using cantools.
-    """
-    if msg.is_multiplexed():
-        return None
-    plan: list[_PlanSignal] = []
-    for sig in msg.signals:
-        if (sig.byte_order != "little_endian" or sig.is_float or sig.scale != 1
-                or sig.offset != 0 or sig.minimum is None or sig.maximum is None
-                or sig.minimum != int(sig.minimum) or sig.maximum != int(sig.maximum)):
-            return None
-        plan.append((sig.name, sig.start, sig.length, sig.is_signed, int(sig.minimum),
-                     int(sig.maximum)))
-    return tuple(plan)
 
 
 def _fast_plan(plan: tuple[_PlanSignal, ...] | None) -> tuple[_FastSignal, ...] | None:
@@ -164,27 +127,6 @@ def _fast_plan(plan: tuple[_PlanSignal, ...] | None) -> tuple[_FastSignal, ...] 
         return None
     return tuple((name, start, (1 << n) - 1, (1 << (n - 1)) if signed else 0, lo, hi)
                  for name, start, n, signed, lo, hi in plan)
-
-
-def _representable(n: int, signed: bool) -> tuple[int, int]:
-    """The values an ``n``-bit field holds: two's complement when ``signed``."""
-    return (-(1 << (n - 1)), (1 << (n - 1)) - 1) if signed else (0, (1 << n) - 1)
-
-
-def _exact(plan: tuple[_PlanSignal, ...] | None, length: int) -> bool:
-    """True when every value :meth:`Codec.encode` accepts decodes back to itself: distinct
-    names, fields inside the message and not overlapping, each DBC range inside what its
-    field holds (a value the field cannot hold would be masked on the wire)."""
-    if plan is None or len({sig[0] for sig in plan}) != len(plan):
-        return False
-    used = 0
-    for _name, start, n, signed, lo, hi in plan:
-        bits = ((1 << n) - 1) << start
-        rlo, rhi = _representable(n, signed)
-        if start < 0 or start + n > 8 * length or used & bits or lo < rlo or hi > rhi:
-            return False
-        used |= bits
-    return True
 
 
 class EncodedMessage(can.Message):
@@ -199,7 +141,7 @@ class EncodedMessage(can.Message):
     __slots__ = ("_aid", "_db", "_fd", "_frame", "_payload", "_signals")
 
     def __init__(self, arbitration_id: int, payload: bytes, is_fd: bool,
-                 db: cantools.database.can.Database | None, signals: dict[str, int]) -> None:
+                 db: object | None, signals: dict[str, int]) -> None:
         # every slot as ``can.Message(arbitration_id=..., data=payload, is_extended_id=False,
         # is_fd=...)`` sets it (a test compares them all), without its keyword handling
         self.timestamp = 0.0
@@ -231,39 +173,60 @@ class EncodedMessage(can.Message):
 
 
 # What decode reads per base ID: name, length (bytes), CAN FD, bit plan (masks and sign bits
-# computed: :func:`_fast_plan`), the cantools message.
-_Dec = tuple[str, int, bool, "tuple[_FastSignal, ...] | None", Any]
+# computed: :func:`_fast_plan`), the message's summary.
+_Dec = tuple[str, int, bool, "tuple[_FastSignal, ...] | None", MessageInfo]
 
 
 class Codec:
     """Encode and decode protocol frames.
 
-    :param db: a cantools database; the shipped DBC by default.
+    :param db: a cantools database; default the shipped protocol, read from its summary
+        (:func:`hil.protocol.summary.protocol_summary`: no cantools import until a message
+        needs it).
     """
 
     def __init__(self, db: cantools.database.can.Database | None = None) -> None:
-        self.db = db if db is not None else load_database()
-        self._by_base: dict[int, Any] = {}
-        self._by_name: dict[str, Any] = {}
+        summary: ProtocolSummary = protocol_summary() if db is None else summarize(db)
+        self._db = db
+        #: the identity of this codec's database: an :class:`EncodedMessage` of a codec with
+        #: the same token decodes without reading its bits (every default codec of a process
+        #: shares the one summary)
+        self.token: object = summary if db is None else db
+        #: every message at its base ID, in the DBC's order (what the rig's tools list)
+        self.messages: tuple[MessageInfo, ...] = summary.messages
+        self._by_base: dict[int, MessageInfo] = {}
+        self._by_name: dict[str, MessageInfo] = {}
         self._plans: dict[str, tuple[_PlanSignal, ...]] = {}
-        #: per base ID / per name, what decode / encode read on every frame (cantools'
-        #: properties are Python calls): see ``_Dec``; for encode: base ID, length (bytes),
-        #: CAN FD, bit plan, and the database when the message is exact (:func:`_exact`)
+        #: per base ID / per name, what decode / encode read on every frame: see ``_Dec``;
+        #: for encode: base ID, length (bytes), CAN FD, bit plan, and the token when the
+        #: message is exact (:func:`_exact`)
         self._dec: dict[int, _Dec] = {}
         self._enc: dict[str, tuple[int, int, bool, tuple[_FastSignal, ...] | None,
-                                   cantools.database.can.Database | None]] = {}
-        for msg in self.db.messages:
+                                   object | None]] = {}
+        for msg in self.messages:
             if msg.frame_id & NODE_MASK:
                 raise ProtocolError(f"DBC message {msg.name}: id {msg.frame_id:#x} has node bits")
             self._by_base[msg.frame_id] = msg
             self._by_name[msg.name] = msg
-            plan = _bit_plan(msg)
+            plan = msg.plan
             if plan is not None:
                 self._plans[msg.name] = plan
             fast = _fast_plan(plan)
-            self._dec[msg.frame_id] = (msg.name, msg.length, bool(msg.is_fd), fast, msg)
-            self._enc[msg.name] = (int(msg.frame_id), msg.length, bool(msg.is_fd), fast,
-                                   self.db if _exact(plan, msg.length) else None)
+            self._dec[msg.frame_id] = (msg.name, msg.length, msg.is_fd, fast, msg)
+            self._enc[msg.name] = (msg.frame_id, msg.length, msg.is_fd, fast,
+                                   self.token if msg.exact else None)
+
+    @property
+    def db(self) -> cantools.database.can.Database:
+        """The cantools database (the shipped one is loaded on first use: cantools' import
+        and parse, ~0.15 s)."""
+        if self._db is None:
+            self._db = load_database()
+        return self._db
+
+    def _cantools_message(self, name: str) -> Any:
+        """The cantools message ``name`` (for what the bit plan does not cover)."""
+        return self.db.get_message_by_name(name)
 
     def seq_mask(self, name: str) -> int:
         """Bit mask of frame ``name``'s ``seq`` signal (0 when it has none)."""
@@ -304,7 +267,9 @@ class Codec:
             else:
                 return EncodedMessage(fid, raw.to_bytes(length, "little"), fd, exact_db,
                                       signals)
-        msg = self._by_name[name]
+        import cantools.database
+
+        msg = self._cantools_message(name)
         try:
             data = msg.encode(signals, scaling=False, strict=True)
         except (cantools.database.EncodeError, KeyError, ValueError) as exc:
@@ -314,7 +279,7 @@ class Codec:
 
     def decode(self, message: can.Message) -> Frame | BadFrame:
         """Decode a received frame; a frame that can't be understood is a :class:`BadFrame`."""
-        if type(message) is EncodedMessage and message._db is self.db:
+        if type(message) is EncodedMessage and message._db is self.token:
             m = message
             if (m.data == m._payload and m.arbitration_id == m._aid and m.is_fd is m._fd
                     and not (m.is_extended_id or m.is_remote_frame or m.is_error_frame
@@ -396,9 +361,12 @@ class Codec:
                                     f"{name}.{sname}={v} out of range")
                 out[sname] = v
             return _frame(name, aid & NODE_MASK, out, timestamp)
+        import cantools.database
+
         data = bytes(data)
+        cmsg = self._cantools_message(name)
         try:
-            signals = msg.decode(data, decode_choices=False, scaling=False)
+            signals = cmsg.decode(data, decode_choices=False, scaling=False)
         except (cantools.database.DecodeError, ValueError) as exc:  # pragma: no cover
             return BadFrame(BadReason.UNDECODABLE, aid, data, str(exc))
         for sig in msg.signals:

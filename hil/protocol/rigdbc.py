@@ -14,17 +14,21 @@ is sent once per tick and gets ``GenMsgCycleTime`` = the scenario's tick period 
 from __future__ import annotations
 
 import copy
+import hashlib
+import json
 from collections.abc import Mapping
-from typing import Any
-
-import cantools
-import cantools.database
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from hil.errors import ProtocolError
 
 from .codec import MAX_NODE, NODE_MASK, load_database
+from .summary import cache_folder, protocol_summary, read_entry, write_entry
 
-__all__ = ["node_message_name", "rig_database", "rig_dbc_text"]
+if TYPE_CHECKING:
+    import cantools.database
+
+__all__ = ["cached_rig_dbc_text", "node_message_name", "rig_database", "rig_dbc_text"]
 
 _PER_TICK = "HilPerTick"
 _ADDRESSED = "HilNodeAddressed"
@@ -82,4 +86,27 @@ def rig_database(nodes: Mapping[int, str], *, period_ms: float | None = None,
 def rig_dbc_text(nodes: Mapping[int, str], *, period_ms: float | None = None) -> str:
     """:func:`rig_database` as DBC text (what ``rig.dbc`` of a run directory holds)."""
     text: str = rig_database(nodes, period_ms=period_ms).as_dbc_string()
+    return text
+
+
+def cached_rig_dbc_text(nodes: Mapping[int, str], *, period_ms: float | None = None) -> str:
+    """:func:`rig_dbc_text`, from a checked cache entry when one exists (the protocol cache of
+    :mod:`hil.protocol.summary`): the text is a function of the protocol's sources (the
+    summary's key), this module's source, the nodes and the period, and cantools' import and
+    expansion cost 0.3 s of CPU per ``hil run`` (2-vCPU AMD EPYC, 2026-12-17)."""
+    folder = cache_folder()
+    if folder is None:
+        return rig_dbc_text(nodes, period_ms=period_ms)
+    h = hashlib.sha256(b"hilgate rig.dbc 1\n")
+    h.update(protocol_summary().key.encode())
+    h.update(Path(__file__).resolve().read_bytes())
+    h.update(json.dumps([sorted((int(k), str(v)) for k, v in nodes.items()),
+                         None if period_ms is None else repr(float(period_ms))]).encode())
+    key = h.hexdigest()
+    path = folder / f"rigdbc-{key}.json"
+    text = read_entry(path, key)
+    if isinstance(text, str):
+        return text
+    text = rig_dbc_text(nodes, period_ms=period_ms)
+    write_entry(path, key, text)
     return text

@@ -44,7 +44,7 @@ class BusLogger:
         self._stop = threading.Event()
         # frames whose 16-bit seq is the plant step (the lockstep clock of each plant family)
         codec = Codec()
-        names = {m.name for m in codec.db.messages}
+        names = {m.name for m in codec.messages}
         self._seq_bases = {codec.frame_id(n, 0) for n in ("MOTOR_SPEED", "CMG_SAMPLE")
                            if n in names}
         self._status_id = codec.frame_id("SIM_STATUS", 0)

@@ -113,10 +113,11 @@ def start_side_jobs(sc: Scenario, out: Path, jobs: SideJobs | None) -> SideStart
 def write_rig_dbc(sc: Scenario, path: Path) -> None:
     """``rig.dbc``: the protocol expanded to the scenario's node IDs (stock tools decode
     ``can.log`` with it, no mask); per-tick frames carry the tick period as their cycle time."""
-    from hil.protocol.rigdbc import rig_dbc_text
+    from hil.protocol.rigdbc import cached_rig_dbc_text
 
     nodes = {n.id: n.firmware for n in sc.nodes}
-    path.write_text(rig_dbc_text(nodes, period_ms=1000.0 / sc.rate_hz), encoding="utf-8")
+    path.write_text(cached_rig_dbc_text(nodes, period_ms=1000.0 / sc.rate_hz),
+                    encoding="utf-8")
 
 
 def write_mcap(out: Path, tlog_epoch_us: int | None = None) -> dict[str, Any]:

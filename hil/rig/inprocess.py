@@ -343,7 +343,7 @@ def can_log_by_node(log: Path) -> dict[int, dict[str, list[str]]]:
     a frame no barrier waits for was logged at — both vary between multi-process runs (a
     node's frame that the plant does not wait for, its NODE_STATUS, races the plant's next
     frames to that node to the logger)."""
-    senders = {m.frame_id & ~0xF: (m.senders or ["?"])[0] for m in Codec().db.messages}
+    senders = {m.frame_id & ~0xF: (m.senders or ["?"])[0] for m in Codec().messages}
     out: dict[int, dict[str, list[str]]] = {}
     for line in log.read_text().splitlines():
         frame = line.split()[2]
@@ -357,7 +357,7 @@ def plant_lines(log: Path) -> list[str]:
     """The lines of ``can.log`` (stamp and frame) the plant and the orchestrator sent (DBC
     senders ``PLANT``/``SIM``): their stamps are the step they were sent at, in any mode."""
     codec = Codec()
-    bases = {m.frame_id & ~0xF for m in codec.db.messages
+    bases = {m.frame_id & ~0xF for m in codec.messages
              if {"PLANT", "SIM"} & set(m.senders or [])}
     return [line for line in log.read_text().splitlines()
             if int(line.split()[2].split("#")[0], 16) & ~0xF in bases]

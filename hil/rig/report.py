@@ -28,7 +28,7 @@ def logged_frames(path: Path, period_s: float, lockstep: bool) -> list[LoggedFra
     in real time the step is unwrapped from the 16-bit ``seq`` of the plant's sample frames
     and SIM_STATUS, as the run's bus logger did."""
     codec = Codec()
-    names = {m.name for m in codec.db.messages}
+    names = {m.name for m in codec.messages}
     seq_bases = {codec.frame_id(n, 0) for n in _SEQ_FRAMES if n in names}
     status_id = codec.frame_id("SIM_STATUS", 0)
     step = 0
