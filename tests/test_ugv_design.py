@@ -107,10 +107,14 @@ def test_fixed_point_program_tracks_its_float_matrices(law: str) -> None:
         worst = max(worst, abs(yq - yf))
     assert worst < 8.0  # Q12 N·m counts: < 2 mN·m (0.04 % of the 4.7 N·m authority)
     r = pl["design"]["realization"]
-    # balanced form (rigs/ugv/realize.py): the triple W1 pole at 100 rad/s is sensitive to
-    # coefficient rounding, so its poles move by ~1e-3 (measured 1.1e-3, 2026-12-17)
-    assert pl["kind"] == "state_space[balanced]"
-    assert r["max_pole_shift"] < 2e-3 and r["in_format"] == "Q23.0"
+    # canonical balanced coordinates truncated at σ >= 1e-6·σ₁ (rigs/ugv/realize.py): 9 of the
+    # 14 states, the transfer function within 3.2e-7 (relative) of the full design, pole shift
+    # 7.3e-8 (2026-12-17; the toolchain's 14-state balanced form moved them by ~1e-3)
+    assert pl["kind"] == "state_space[given]"
+    assert r["max_pole_shift"] < 1e-5 and r["in_format"] == "Q23.0"
+    bt = r["balanced_truncation"]
+    assert (bt["states_full"], bt["states_kept"]) == (14, 9)
+    assert bt["tf_error_rel"] < 1e-5
 
 
 def test_spread_reading_binds_on_eps_bar() -> None:
