@@ -97,16 +97,38 @@ def _gramian_factor(w: FloatArray) -> FloatArray:
     return out
 
 
+def _krylov_factor(a: FloatArray, b: FloatArray) -> FloatArray:
+    """L with L Lᵀ = Σₖ aᵏ b bᵀ aᵏᵀ (the discrete Gramian), without forming the Gramian.
+
+    Squared Smith iteration: L ← [L, aᵏ L], aᵏ ← (aᵏ)², each step compressed to n columns by
+    a QR factorization, until aᵏ L is below round-off. The factor's condition is the square
+    root of the Gramian's, so directions a Gramian of condition 1e20 loses to round-off keep
+    ~7 digits here (the UGV controller's Gramians in the design's coordinates: 1e18-1e21).
+    """
+    lf = b.copy()
+    ak = a.copy()
+    for _ in range(64):
+        step = ak @ lf
+        if float(np.linalg.norm(step)) <= 1e-18 * float(np.linalg.norm(lf)):
+            break
+        full = np.hstack([lf, step])
+        _, rr = np.linalg.qr(full.T, mode="reduced")
+        lf = rr.T
+        ak = ak @ ak
+    else:
+        raise ConfigError("balanced_ss: the Gramian series did not converge (poles on |z| = 1?)")
+    return np.asarray(lf, dtype=float)
+
+
 def _balance_pass(a: FloatArray, b: FloatArray, c: FloatArray, discrete: bool
                   ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """One square-root balancing step: ``(T, T⁻¹, σ)`` with x = T z (Laub et al. 1987)."""
     if discrete:
-        wc = sla.solve_discrete_lyapunov(a, b @ b.T)
-        wo = sla.solve_discrete_lyapunov(a.T, c.T @ c)
+        lc, lo = _krylov_factor(a, b), _krylov_factor(a.T, c.T)
     else:
         wc = sla.solve_continuous_lyapunov(a, -b @ b.T)
         wo = sla.solve_continuous_lyapunov(a.T, -c.T @ c)
-    lc, lo = _gramian_factor(wc), _gramian_factor(wo)
+        lc, lo = _gramian_factor(wc), _gramian_factor(wo)
     u, sv, vt = np.linalg.svd(lo.T @ lc)
     if not (sv.size and sv[0] > 0.0 and np.all(np.isfinite(sv))):
         raise ConfigError("balanced_ss: the Gramians are zero or not finite")

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import control as ct
 import numpy as np
 import pytest
 
-from controllers.minreal import minreal_ss
+from controllers.minreal import balanced_ss, minreal_ss
 from hil.errors import ConfigError
 
 
@@ -79,3 +81,93 @@ def test_bad_tolerance_refused(tol: float) -> None:
 def test_not_a_state_space_refused() -> None:
     with pytest.raises(ConfigError):
         minreal_ss(ct.tf([1], [1, 1]), 1e-6)  # type: ignore[arg-type]
+
+
+def _stable_discrete(rng: np.random.Generator, n: int, m: int = 1, p: int = 1) -> ct.StateSpace:
+    """A random stable discrete system (real poles in ±0.9, then a random similarity)."""
+    t = rng.standard_normal((n, n)) + 3.0 * np.eye(n)
+    a = t @ np.diag(rng.uniform(-0.9, 0.9, n)) @ np.linalg.inv(t)
+    return ct.ss(a, rng.standard_normal((n, m)), rng.standard_normal((p, n)),
+                 rng.standard_normal((p, m)), 0.01)
+
+
+def _gramians(s: ct.StateSpace) -> tuple[np.ndarray, np.ndarray]:
+    import scipy.linalg as sla
+
+    a, b, c = (np.asarray(x) for x in (s.A, s.B, s.C))
+    return (sla.solve_discrete_lyapunov(a, b @ b.T), sla.solve_discrete_lyapunov(a.T, c.T @ c))
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_balanced_is_balanced_and_canonical(seed: int) -> None:
+    """Both Gramians are diag(σ); and the result does not depend on the coordinates it was
+    computed from (a random similarity of the input gives the same matrices to round-off),
+    which is what keeps it stable against last-bit noise."""
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(2, 7))
+    s = _stable_discrete(rng, n)
+    bal, sv = balanced_ss(s)
+    assert bal.nstates == n and bal.dt == 0.01 and np.all(np.diff(sv) <= 0)
+    wc, wo = _gramians(bal)
+    np.testing.assert_allclose(wc, np.diag(sv), atol=1e-9 * sv[0])
+    np.testing.assert_allclose(wo, np.diag(sv), atol=1e-9 * sv[0])
+    assert _tf_error(s, bal) < 1e-9
+    t = rng.standard_normal((n, n)) + 2.0 * np.eye(n)
+    ti = np.linalg.inv(t)
+    moved = ct.ss(ti @ s.A @ t, ti @ s.B, s.C @ t, s.D, s.dt)
+    again, sv2 = balanced_ss(moved)
+    np.testing.assert_allclose(sv2, sv, rtol=1e-9)
+    for name in ("A", "B", "C"):
+        x, y = np.asarray(getattr(bal, name)), np.asarray(getattr(again, name))
+        np.testing.assert_allclose(y, x, atol=1e-7 * float(np.max(np.abs(x))))
+    assert np.all(np.asarray(bal.B)[:, 0] > 0)  # the sign rule
+
+
+def test_equal_hankel_singular_values_get_one_basis() -> None:
+    """An all-pass system has every σ = 1: any rotation is balanced; the cluster rule picks
+    one, the same from rotated inputs."""
+    rng = np.random.default_rng(7)
+    # discrete all-pass (z·0.5 − 1)(z·0.3 − 1)/((z − 0.5)(z − 0.3)), as a state space
+    ap = ct.ss(ct.tf(np.polymul([0.5, -1.0], [0.3, -1.0]), np.polymul([1, -0.5], [1, -0.3]),
+                     0.01))
+    bal, sv = balanced_ss(ap)
+    np.testing.assert_allclose(sv, [1.0, 1.0], rtol=1e-9)
+    for _ in range(5):
+        t = rng.standard_normal((2, 2)) + 2.0 * np.eye(2)
+        ti = np.linalg.inv(t)
+        again, _ = balanced_ss(ct.ss(ti @ ap.A @ t, ti @ ap.B, ap.C @ t, ap.D, ap.dt))
+        np.testing.assert_allclose(np.asarray(again.A), np.asarray(bal.A), atol=1e-9)
+        np.testing.assert_allclose(np.asarray(again.B), np.asarray(bal.B), atol=1e-9)
+    assert abs(float(np.asarray(bal.B)[1, 0])) < 1e-12  # B = [β, 0] inside the cluster
+
+
+def test_truncation_drops_weak_states_within_the_bound() -> None:
+    rng = np.random.default_rng(3)
+    s = _stable_discrete(rng, 4)
+    # a nearly cancelled mode: pole 0.2 with residue 1e-6
+    a = np.zeros((5, 5))
+    a[:4, :4] = s.A
+    a[4, 4] = 0.2
+    b = np.vstack([s.B, [[1e-3]]])
+    c = np.hstack([s.C, [[1e-3]]])
+    weak = ct.ss(a, b, c, s.D, s.dt)
+    with pytest.raises(ConfigError, match="not minimal"):
+        balanced_ss(ct.ss(a, np.vstack([s.B, [[0.0]]]), c, s.D, s.dt))
+    full_sv = balanced_ss(weak)[1]
+    assert full_sv[-1] < 1e-4 * full_sv[-2]  # the weak mode is the smallest σ by far
+    red, sv = balanced_ss(weak, truncate_rtol=math.sqrt(full_sv[-1] * full_sv[-2]) / full_sv[0])
+    assert red.nstates == 4 and sv.size == 4
+    w = np.exp(1j * np.linspace(1e-3, np.pi, 400))
+    err = np.max(np.abs(np.asarray(weak(w)).ravel() - np.asarray(red(w)).ravel()))
+    assert err <= 2.0 * full_sv[-1] * (1 + 1e-6) + 1e-12
+
+
+@pytest.mark.parametrize("bad", ["unstable", "rtol", "type"])
+def test_balanced_refuses_bad_input(bad: str) -> None:
+    with pytest.raises(ConfigError):
+        if bad == "unstable":
+            balanced_ss(ct.ss([[1.2]], [[1.0]], [[1.0]], [[0.0]], 0.01))
+        elif bad == "rtol":
+            balanced_ss(ct.ss([[0.5]], [[1.0]], [[1.0]], [[0.0]], 0.01), truncate_rtol=2.0)
+        else:
+            balanced_ss(ct.tf([1], [1, 0.5], 0.01))

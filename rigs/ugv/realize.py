@@ -50,7 +50,7 @@ if TYPE_CHECKING:
 
 __all__ = ["DESIGN_MODULES", "LAWS", "Q_TAU", "TRUNCATE_RTOL", "balanced_counts", "build_fixed",
            "controller_in_counts", "controller_payload", "designs", "range_excitation",
-           "reduction_error"]
+           "reduction_error", "tie_margin"]
 
 Q_TAU = 12
 """ν (roll torque command) is Q12 N·m on the MCU."""
@@ -150,6 +150,24 @@ def reduction_error(full: ct.StateSpace, reduced: ct.StateSpace, n: int = 2000) 
     return float(np.max(np.abs(rf - rr)) / np.max(np.abs(rf)))
 
 
+def tie_margin(real: LinearRealization) -> float:
+    """The smallest distance, in coefficient LSBs, of a design coefficient (scaled to its
+    integer) from a rounding tie (0.5 is the most, 0 a tie); power-of-2 coefficients are exact
+    and skipped. A last-bit change of the float coefficients (relative ~1e-16, i.e. ~1e-9 LSB
+    at 24 bits) cannot flip an integer whose margin is larger than that change."""
+    floats = {nm: w for st in real.graph.statements for _, w, nm in st.terms}
+    best = 0.5
+    for st in real.program.statements:
+        for t in st.terms:
+            w = floats.get(t.name, 0.0)
+            if w == 0.0 or abs(t.coef) <= 1 or math.frexp(abs(w))[0] == 0.5:
+                continue
+            e = round(math.log2(abs(t.coef) / abs(w)))
+            v = math.ldexp(w, e)
+            best = min(best, 0.5 - abs(v - round(v)))
+    return best
+
+
 def build_fixed(law: str) -> LinearRealization:
     """The toolchain realization of ``law``'s controller (module docstring)."""
     from controllers.fixedpoint import QFormat, state_space
@@ -188,6 +206,7 @@ def _payload() -> dict[str, Any]:
             "rtol": TRUNCATE_RTOL, "states_kept": int(kb.nstates), "states_full": int(k.nstates),
             "hsv_kept_rel": [float(v / hsv[0]) for v in hsv],
             "tf_error_rel": reduction_error(k, kb)}
+        facts["realization"]["min_tie_distance_lsb"] = tie_margin(real)
         out[law] = {"kind": real.kind, "program": program_to_dict(real.program), "kd": mats,
                     "design": facts}
     return out
