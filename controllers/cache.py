@@ -19,6 +19,12 @@ machines that build designs in several processes at once); unset or ``0`` leaves
 own count. Not limited by default: on the 2-vCPU machine a cold UGV build took the same CPU
 with one thread and 2.3 s more wall (``benchmarks/bench_design_threads.py``, 2026-12-17, load
 ~2; docs/benchmarks.md).
+
+The thread count is **not** part of the key: a design whose numbers would depend on it must
+not depend on it. The UGV build runs on one BLAS thread whatever this variable says, in a
+well-conditioned realization (:mod:`rigs.ugv.realize`); the CMG build gave the same payload
+with 1 and 2 threads and pinned (2026-12-17). ``tests/test_ugv_design_threads.py`` checks
+the UGV one in fresh processes.
 """
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ checks:
   # rotor 1 reaches 893 rad/s in the recovery (ν clamped at TAU_MAX = 4.7 N·m)
   omega_max_rad_s: 900.0
   servo_max_rad: 3.1416
-  # 24-bit balanced realization of the 14-state law: the float twin differs by 1.3e-4 rad
-  # (the triple W1 pole at 100 rad/s makes the poles sensitive to coefficient rounding)
+  # 24-bit canonical balanced realization of the law's 9 states with σ >= 1e-6·σ₁ (of 14;
+  # rigs/ugv/realize.py): the float twin (all 14 states) differs by 2.4e-4 rad (2026-12-17 21:45 UTC)
   fixed_vs_float_rad: 0.0005
   param_readback: 1
