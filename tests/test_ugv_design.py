@@ -127,3 +127,26 @@ def test_spread_reading_binds_on_eps_bar() -> None:
     assert d.search.eps == pytest.approx(EPS_BAR, rel=1e-3)
     assert d.b == pytest.approx(0.3023, abs=1e-3)
     assert d.b < controller_payload()["rfl"]["design"]["b_Ps_C"]
+
+
+def test_realization_coordinates_survive_last_bit_noise() -> None:
+    """The conditioning behind the thread-count invariance (tests/test_ugv_design_threads.py):
+    one-ulp changes of the 14-state Kd (what another BLAS thread count did to the Tustin step)
+    move the canonical balanced, truncated realization by < 1e-9 of its largest entry. The
+    toolchain's 14-state balancing, used before, gave other coordinates (190 of 225 integers
+    different, 2026-12-17)."""
+    from controllers.minreal import balanced_ss
+    from rigs.ugv.realize import TRUNCATE_RTOL
+
+    k = controller_payload()["rfl"]["kd"]
+    a, b, c, d = (np.asarray(k[n], dtype=float) for n in "ABCD")
+    ref, sv = balanced_ss(ct.ss(a, b, c, d, TS), truncate_rtol=TRUNCATE_RTOL)
+    assert ref.nstates == 9 and sv[-1] / sv[0] > TRUNCATE_RTOL
+    rng = np.random.default_rng(16)
+    for _ in range(3):
+        def ulp(m: np.ndarray) -> np.ndarray:
+            return m + rng.choice([-1.0, 0.0, 1.0], m.shape) * np.spacing(m)
+        got, _ = balanced_ss(ct.ss(ulp(a), ulp(b), ulp(c), d, TS), truncate_rtol=TRUNCATE_RTOL)
+        for name in ("A", "B", "C"):
+            x, y = np.asarray(getattr(ref, name)), np.asarray(getattr(got, name))
+            assert np.max(np.abs(x - y)) < 1e-9 * np.max(np.abs(x)), name
