@@ -107,10 +107,14 @@ def test_fixed_point_program_tracks_its_float_matrices(law: str) -> None:
         worst = max(worst, abs(yq - yf))
     assert worst < 8.0  # Q12 N·m counts: < 2 mN·m (0.04 % of the 4.7 N·m authority)
     r = pl["design"]["realization"]
-    # balanced form (rigs/ugv/realize.py): the triple W1 pole at 100 rad/s is sensitive to
-    # coefficient rounding, so its poles move by ~1e-3 (measured 1.1e-3, 2026-12-17)
-    assert pl["kind"] == "state_space[balanced]"
-    assert r["max_pole_shift"] < 2e-3 and r["in_format"] == "Q23.0"
+    # canonical balanced coordinates truncated at σ >= 1e-6·σ₁ (rigs/ugv/realize.py): 9 of the
+    # 14 states, the transfer function within 3.2e-7 (relative) of the full design, pole shift
+    # 7.3e-8 (2026-12-17; the toolchain's 14-state balanced form moved them by ~1e-3)
+    assert pl["kind"] == "state_space[given]"
+    assert r["max_pole_shift"] < 1e-5 and r["in_format"] == "Q23.0"
+    bt = r["balanced_truncation"]
+    assert (bt["states_full"], bt["states_kept"]) == (14, 9)
+    assert bt["tf_error_rel"] < 1e-5
 
 
 def test_spread_reading_binds_on_eps_bar() -> None:
@@ -123,3 +127,26 @@ def test_spread_reading_binds_on_eps_bar() -> None:
     assert d.search.eps == pytest.approx(EPS_BAR, rel=1e-3)
     assert d.b == pytest.approx(0.3023, abs=1e-3)
     assert d.b < controller_payload()["rfl"]["design"]["b_Ps_C"]
+
+
+def test_realization_coordinates_survive_last_bit_noise() -> None:
+    """The conditioning behind the thread-count invariance (tests/test_ugv_design_threads.py):
+    one-ulp changes of the 14-state Kd (what another BLAS thread count did to the Tustin step)
+    move the canonical balanced, truncated realization by < 1e-9 of its largest entry. The
+    toolchain's 14-state balancing, used before, gave other coordinates (190 of 225 integers
+    different, 2026-12-17)."""
+    from controllers.minreal import balanced_ss
+    from rigs.ugv.realize import TRUNCATE_RTOL
+
+    k = controller_payload()["rfl"]["kd"]
+    a, b, c, d = (np.asarray(k[n], dtype=float) for n in "ABCD")
+    ref, sv = balanced_ss(ct.ss(a, b, c, d, TS), truncate_rtol=TRUNCATE_RTOL)
+    assert ref.nstates == 9 and sv[-1] / sv[0] > TRUNCATE_RTOL
+    rng = np.random.default_rng(16)
+    for _ in range(3):
+        def ulp(m: np.ndarray) -> np.ndarray:
+            return m + rng.choice([-1.0, 0.0, 1.0], m.shape) * np.spacing(m)
+        got, _ = balanced_ss(ct.ss(ulp(a), ulp(b), ulp(c), d, TS), truncate_rtol=TRUNCATE_RTOL)
+        for name in ("A", "B", "C"):
+            x, y = np.asarray(getattr(ref, name)), np.asarray(getattr(got, name))
+            assert np.max(np.abs(x - y)) < 1e-9 * np.max(np.abs(x)), name
