@@ -245,6 +245,7 @@ def _cmd_up(a: argparse.Namespace) -> int:
     from hil.plants.runner import FREE_RUN, SimCommand
     from hil.rig.orchestrator import Rig, default_out_dir, write_rig_dbc
     from hil.rig.outputs import CanLogStream
+    from hil.rig.procs import FAILSAFE_GRACE_S
     from hil.rig.scenario import load_scenario, resolve_settings
 
     stage = _stage_printer(a.quiet)
@@ -286,7 +287,7 @@ def _cmd_up(a: argparse.Namespace) -> int:
               f"{settings.param_encoding} ({settings.sources['param_encoding']}); "
               "Ctrl-C stops", flush=True)
         while not stop:
-            rig.procs.check()
+            rig.procs.check(grace_s=FAILSAFE_GRACE_S)
             time.sleep(0.2)
     finally:
         rig.close()

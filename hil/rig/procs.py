@@ -19,9 +19,18 @@ from types import TracebackType
 from hil.errors import ProcessError
 from hil.lifeline import child_env, pdeathsig_preexec, stop_process, wait_exit
 
-__all__ = ["ManagedProcess", "ProcessGroup", "start_timeout_s", "stop_process"]
+__all__ = ["FAILSAFE_GRACE_S", "ManagedProcess", "ProcessGroup", "start_timeout_s",
+           "stop_process"]
 
 # stop_process lives in the base layer (the buses stop their hub and relay children with it)
+
+
+#: ``hil up``: how long the rest of a rig keeps running after one of its processes died, s:
+#: longer than the shipped nodes' watchdogs, so each node's own failsafe (outputs safe, the
+#: fault told to the ground station) acts before the rig's stop (it overtook the motor
+#: module's 50 ms watchdog in about a third of the runs of
+#: ``tests/test_stop_statustext.py``, 2026-12-17)
+FAILSAFE_GRACE_S = 0.5
 
 
 def start_timeout_s() -> float:
@@ -108,9 +117,14 @@ class ProcessGroup:
                 return p
         raise ProcessError(f"no process with role {role!r}")
 
-    def check(self, *, allow: frozenset[str] = frozenset()) -> None:
+    def check(self, *, allow: frozenset[str] = frozenset(), grace_s: float = 0.0) -> None:
         """Raise if a child died (except the roles in ``allow``).
 
+        :param grace_s: when one died, wait this long (s) before raising, the others still
+            running: a real-time rig's nodes are their own failsafe (a node whose plant went
+            silent drives its outputs safe and reports the fault to the ground station after
+            its watchdog, 50 ms for the OS4 motor module), and the rig's stop must not
+            overtake that (see :data:`FAILSAFE_GRACE_S`).
         :raises ProcessError: with the dead child's log tail.
         """
         for p in self.procs:
@@ -118,6 +132,8 @@ class ProcessGroup:
                 continue
             code = p.returncode()
             if code is not None:
+                if grace_s > 0:
+                    time.sleep(grace_s)
                 raise ProcessError(f"{p.role} (pid {p.pid}) exited with code {code}: "
                                    f"{p.last_line()} (log {p.log_path})")
 
