@@ -31,7 +31,7 @@ import scipy.linalg as sla
 
 from hil.errors import ConfigError
 
-__all__ = ["balanced_ss", "minreal_ss"]
+__all__ = ["balanced_ss", "minreal_ss", "modal_ss"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -244,3 +244,208 @@ def balanced_ss(sys: ct.StateSpace, *, cluster_rtol: float = 1e-3,
             bb[k, :] *= -1.0
             cb[:, k] *= -1.0
     return ct.ss(ab, bb, cb, d, sys.dt), np.asarray(sv, dtype=float)
+
+
+def _mode_clusters(ev: npt.NDArray[np.complex128], rtol: float) -> list[list[int]]:
+    """Eigenvalue indices grouped by single linkage (|λᵢ − λⱼ| ≤ rtol·max(1, |λᵢ|, |λⱼ|))."""
+    n = ev.size
+    label = list(range(n))
+
+    def find(i: int) -> int:
+        while label[i] != i:
+            label[i] = label[label[i]]
+            i = label[i]
+        return i
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            if abs(ev[i] - ev[j]) <= rtol * max(1.0, abs(ev[i]), abs(ev[j])):
+                label[find(i)] = find(j)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    return list(groups.values())
+
+
+def _gram_schmidt(cands: list[FloatArray], k: int, what: str) -> FloatArray:
+    """Orthonormal basis (k columns) by Gram–Schmidt over ``cands`` in order, a candidate
+    taken when its residual is above 1e-6 of its norm (positive projections: signs fixed)."""
+    basis: list[FloatArray] = []
+    for v in cands:
+        scale = float(np.linalg.norm(v))
+        if scale == 0.0:
+            continue
+        r = v / scale
+        for _ in range(2):  # twice is enough (Kahan–Parlett)
+            for q in basis:
+                r = r - (q @ r) * q
+        norm = float(np.linalg.norm(r))
+        if norm > 1e-6:
+            basis.append(r / norm)
+        if len(basis) == k:
+            return np.column_stack(basis)
+    raise ConfigError(f"modal_ss: {what}: its B columns do not fix a basis")
+
+
+def _significant(rows: FloatArray, rtol: float = 1e-6) -> list[FloatArray]:
+    """The rows of ``rows`` whose norm is above ``rtol`` of the largest (noise rows skipped)."""
+    norms = np.linalg.norm(rows, axis=1)
+    top = float(np.max(norms)) if norms.size else 0.0
+    return [rows[i] for i in range(rows.shape[0]) if top > 0.0 and norms[i] > rtol * top]
+
+
+def modal_ss(sys: ct.StateSpace, *, cluster_rtol: float = 1e-2, repeat_rtol: float = 1e-9,
+             noise_rtol: float = 1e-10) -> tuple[ct.StateSpace, dict[str, object]]:
+    """The **canonical** real block-modal realization of ``sys`` and its facts.
+
+    A modal realization is unique only up to each mode's scale and sign, the phase of a
+    complex mode, the order of the modes and any basis inside a repeated eigenvalue; an
+    eigensolver fixes those by its own rules, which are not continuous in the data (a
+    one-ulp change of ``A`` rotates the eigenvectors of a repeated eigenvalue arbitrarily and
+    flips signs). Here they are fixed by the system itself:
+
+    * eigenvalues within ``cluster_rtol`` (relative) of each other form one **cluster**, a
+      real block in an orthonormal basis of its invariant subspace (ordered Schur vectors):
+      near-coincident poles have ill-conditioned eigenvectors (a nearly cancelled mode's
+      output coefficient is then a small difference of large ones, and moves by ~1e-7 of
+      itself for a one-ulp change); their common subspace is well conditioned. A cluster
+      whose eigenvalues agree within
+      ``repeat_rtol`` is a repeated eigenvalue: its block is λ̄·I exactly, λ̄ the mean
+      rounded to 2⁻⁴⁰ (an integrator stays exactly 1). Clusters must be real (closed under
+      conjugation, real eigenvalues; a complex pair clustered with others is refused);
+    * a lone complex pair σ ± jω (ω > 0) is the block [[σ, ω], [−ω, σ]];
+    * modes are ordered by |λ| descending, then Re λ, then Im λ (keys rounded to 1e-9);
+    * a lone real mode has a unit-norm eigenvector, signed so that its first significant B
+      entry (else C entry) is positive; a complex pair (eigenvector of norm √2) is rotated so
+      that its first significant B column (else C row) is (β, 0), β > 0;
+    * a cluster's basis is orthonormal (in the input's coordinates): Gram–Schmidt of its
+      significant B columns, then its C rows, then (distinct poles) their Krylov images
+      (:func:`_gram_schmidt`);
+    * entries of B, C and D below ``noise_rtol`` of their matrix's largest are round-off of
+      structural zeros (decoupled channels) and set to 0; A is exactly block diagonal.
+
+    So the result does not depend on the last bits of the input, nor on an orthogonal change
+    of its coordinates (a general similarity changes the scale of the modes and the metric a
+    cluster is orthonormal in).
+
+    :returns: ``(system, facts)``; facts: ``blocks`` (kind and eigenvalues of each block in
+        order), ``noise_gap`` (the smallest kept entry over the largest zeroed one, relative
+        to their matrix: how clear the zeroing rule was; inf when nothing was zeroed).
+    :raises ConfigError: not a StateSpace, bad tolerances, an unsupported cluster, or an
+        entry between ``noise_rtol`` and 1e3·``noise_rtol`` (ambiguous noise).
+    """
+    if not isinstance(sys, ct.StateSpace):
+        raise ConfigError(f"modal_ss: expected a control.StateSpace, got {type(sys).__name__}")
+    for name, v in (("cluster_rtol", cluster_rtol), ("repeat_rtol", repeat_rtol),
+                    ("noise_rtol", noise_rtol)):
+        if not (math.isfinite(v) and 0.0 < v < 1.0):
+            raise ConfigError(f"modal_ss: {name} must be in (0, 1), got {v!r}")
+    a, b, c, d = (np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
+    n = a.shape[0]
+    ev, vec = np.linalg.eig(a)
+    modes: list[tuple[str, list[int]]] = []
+    for grp in _mode_clusters(ev, cluster_rtol):
+        lam = ev[grp]
+        conj_closed = all(np.min(np.abs(lam - np.conj(x))) <= 1e-12 * max(1.0, abs(x))
+                          or abs(x.imag) <= repeat_rtol * max(1.0, abs(x)) for x in lam)
+        if len(grp) == 1 and abs(lam[0].imag) > repeat_rtol * max(1.0, abs(lam[0])):
+            if lam[0].imag > 0:
+                modes.append(("complex", grp))
+            continue  # the conjugate is the other half of the same pair
+        if len(grp) == 1:
+            modes.append(("real", grp))
+        elif not conj_closed or np.any(np.abs(lam.imag) > repeat_rtol * np.maximum(1.0, abs(lam))):
+            raise ConfigError("modal_ss: a cluster holding complex eigenvalues is not "
+                              f"supported ({np.round(lam, 6).tolist()})")
+        else:
+            spread = float(np.max(np.abs(lam - lam.mean())))
+            kind = "repeated" if spread <= repeat_rtol * max(1.0, abs(lam.mean())) else "cluster"
+            modes.append((kind, grp))
+
+    def key(m: tuple[str, list[int]]) -> tuple[float, float, float]:
+        rho = complex(np.mean(ev[m[1]]))
+        rho = complex(rho.real, abs(rho.imag))
+        return (-round(abs(rho) * 1e9), -round(rho.real * 1e9), -round(rho.imag * 1e9))
+
+    modes.sort(key=key)
+    cols: list[FloatArray] = []
+    spans: list[tuple[str, int, int, list[complex]]] = []
+    for kind, grp in modes:
+        i0 = len(cols)
+        if kind == "real":
+            vr: FloatArray = np.asarray(vec[:, grp[0]].real, dtype=float)
+            cols.append(vr / float(np.linalg.norm(vr)))
+        elif kind == "complex":
+            vc = vec[:, grp[0]] * (math.sqrt(2.0) / float(np.linalg.norm(vec[:, grp[0]])))
+            cols += [np.asarray(vc.real, dtype=float), np.asarray(vc.imag, dtype=float)]
+        else:
+            members = ev[grp]
+
+            def pick(re: float, im: float, members: npt.NDArray[np.complex128] = members) -> bool:
+                x = complex(re, im)
+                return bool(np.min(np.abs(members - x)) <= np.min(np.abs(ev - x)))
+
+            _, z, sdim = sla.schur(a, output="real", sort=pick)
+            if sdim != len(grp):
+                raise ConfigError("modal_ss: the ordered Schur form did not isolate a cluster")
+            cols += [z[:, k] for k in range(sdim)]
+        spans.append((kind, i0, len(cols), [complex(x) for x in ev[grp]]))
+    t = np.column_stack(cols) if cols else np.zeros((0, 0))
+    ti = np.linalg.inv(t) if n else t
+    a0, b0, c0 = ti @ a @ t, ti @ b, c @ t
+    ar = np.zeros((n, n))
+    p, pinv = np.eye(n), np.eye(n)
+    for kind, i, j, eig in spans:
+        blk = a0[i:j, i:j]
+        brow, ccol = _significant(b0[i:j, :].T), _significant(c0[:, i:j])
+        if kind == "real":  # unit-norm eigenvector (the sign: below)
+            ar[i, i] = blk[0, 0]
+        elif kind == "complex":  # rotated so that its first significant B column is (β, 0)
+            ref = brow[0] if brow else ccol[0]
+            phi = math.atan2(float(ref[1]), float(ref[0]))
+            rot = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+            p[i:j, i:j], pinv[i:j, i:j] = rot, rot.T
+            sig, om = float(np.mean(np.diag(blk))), 0.5 * float(blk[0, 1] - blk[1, 0])
+            ar[i:j, i:j] = [[sig, om], [-om, sig]]
+        else:  # orthonormal: Gram–Schmidt of the block's B columns, then their Krylov images
+            k = j - i
+            lbar = float(np.mean(np.diag(blk)))
+            cands: list[FloatArray] = [*brow, *ccol]
+            bk, ck = list(brow), list(ccol)
+            for _ in range(k - 1 if kind == "cluster" else 0):
+                bk, ck = [blk @ v for v in bk], [blk.T @ v for v in ck]
+                cands += bk + ck
+            where = [complex(round(x.real, 6), round(x.imag, 6)) for x in eig]
+            vv = _gram_schmidt(cands, k, f"cluster {where}")
+            vi = vv.T
+            p[i:j, i:j], pinv[i:j, i:j] = vv, vi
+            if kind == "repeated":
+                ar[i:j, i:j] = round(lbar * 2.0**40) / 2.0**40 * np.eye(k)
+            else:
+                ar[i:j, i:j] = vi @ blk @ vv
+    br, cr, dr = pinv @ b0, c0 @ p, d.copy()
+    for kind, i, _, _ in spans:  # a real mode's sign: first significant B (else C) entry > 0
+        if kind == "real":
+            row = _significant(br[i:i + 1, :].T)
+            lead = float(row[0][0]) if row else float(_significant(cr[:, i:i + 1])[0][0])
+            if lead < 0:
+                br[i, :] *= -1.0
+                cr[:, i] *= -1.0
+    gap = math.inf
+    for m in (br, cr, dr):
+        top = float(np.max(np.abs(m))) if m.size else 0.0
+        if top == 0.0:
+            continue
+        rel = np.abs(m) / top
+        small, kept = rel[(rel > 0) & (rel <= noise_rtol)], rel[rel > noise_rtol]
+        if np.any(kept < 1e3 * noise_rtol):
+            raise ConfigError(f"modal_ss: an entry {float(np.min(kept)):.3g} of its matrix's "
+                              "largest is neither round-off nor clearly significant")
+        if small.size:
+            gap = min(gap, float(np.min(kept)) / float(np.max(small)))
+        m[rel <= noise_rtol] = 0.0
+    facts: dict[str, object] = {
+        "blocks": [{"kind": kind, "eig": [[x.real, x.imag] for x in lam]}
+                   for kind, _, _, lam in spans],
+        "noise_gap": gap}
+    return ct.ss(ar, br, cr, dr, sys.dt), facts

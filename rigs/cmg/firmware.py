@@ -37,6 +37,7 @@ import enum
 import functools
 import math
 from collections.abc import Sequence
+from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any
 
 from controllers.cache import cached_design
@@ -56,6 +57,7 @@ from hil.protocol.codec import Frame
 from rigs.cmg.params import RPM, TS, CMGParams
 
 if TYPE_CHECKING:  # design time: numpy, python-control, scipy (a node runs the cached program)
+    import control as ct
     import numpy as np
 
     from controllers.fixedpoint.realizations import LinearRealization
@@ -69,8 +71,11 @@ __all__ = [
     "CMGController",
     "CMGMode",
     "build_fixed_controller",
+    "canonical_coordinates",
+    "canonical_counts",
     "controller_payload",
     "hinf_design",
+    "realize",
     "rpm_from_counts",
 ]
 
@@ -130,7 +135,18 @@ def hinf_design() -> CMGHinfDesign:
     """The paper's H∞ design at 400 rpm, Ts = 4.42 ms (computed once per process)."""
     from rigs.cmg.design import cmg_hinf_design
 
-    return cmg_hinf_design(Ts=TS)
+    with _one_blas_thread():
+        return cmg_hinf_design(Ts=TS)
+
+
+def _one_blas_thread() -> AbstractContextManager[object]:
+    """A context running OpenBLAS (numpy's and scipy's) on one thread: the design's floats
+    must not depend on the thread count (module docstring, "Controller realization")."""
+    import scipy.linalg  # noqa: F401  (load scipy's OpenBLAS before limiting its pool)
+    from threadpoolctl import threadpool_limits
+
+    limit: AbstractContextManager[object] = threadpool_limits(limits=1, user_api="blas")
+    return limit
 
 
 def _range_excitation(design: CMGHinfDesign) -> np.ndarray:
@@ -151,21 +167,67 @@ def _range_excitation(design: CMGHinfDesign) -> np.ndarray:
     return np.asarray(u * scale, dtype=float)
 
 
+def canonical_coordinates(k: ct.StateSpace, u: np.ndarray
+                          ) -> tuple[ct.StateSpace, dict[str, Any]]:
+    """``k`` (the controller in counts) in canonical block-modal coordinates
+    (:func:`controllers.minreal.modal_ss`), each state scaled to its bound over the input
+    sequence ``u`` (counts, shape (n, 4)), and the modal facts. The scaling makes the
+    toolchain's own rescale the identity to round-off (so the integrators' exact 1.0 stays a
+    power of two, whatever the last bits of the bounds)."""
+    import control as ct
+    import numpy as np
+
+    from controllers.minreal import modal_ss
+
+    km, facts = modal_ss(k)
+    a, b, c, d = (np.asarray(m, dtype=float) for m in (km.A, km.B, km.C, km.D))
+    x = np.zeros(a.shape[0])
+    bx = np.zeros(a.shape[0])
+    for uk in u:
+        x = a @ x + b @ uk
+        bx = np.maximum(bx, np.abs(x))
+    s = np.where(bx > 0.0, bx, 1.0)
+    a2 = a * s[None, :] / s[:, None]
+    np.fill_diagonal(a2, np.diag(a))  # a diagonal similarity leaves the diagonal as it is
+    return ct.ss(a2, b / s[:, None], c * s[None, :], d, km.dt), facts
+
+
+@functools.cache
+def canonical_counts() -> tuple[ct.StateSpace, dict[str, Any], np.ndarray]:
+    """:func:`canonical_coordinates` of the design's ``K2d`` in counts over
+    :func:`_range_excitation`, with the excitation (once per process, one BLAS thread)."""
+    from rigs.cmg.design import controller_in_counts
+
+    with _one_blas_thread():
+        design = hinf_design()
+        u = _range_excitation(design)
+        k, facts = canonical_coordinates(controller_in_counts(design.K2d), u)
+    return k, facts, u
+
+
+def realize(k: ct.StateSpace, u: np.ndarray) -> LinearRealization:
+    """The toolchain's fixed-point state space of ``k`` in the coordinates it is given
+    (24-bit states and coefficients, 62-bit accumulators, inputs Q23.0, outputs Q15.0
+    saturating, ranges over ``u`` with one guard bit)."""
+    from controllers.fixedpoint import QFormat, state_space
+
+    return state_space(k, form="given", word=24, coef_word=24, acc_word=62,
+                       in_format=QFormat(24, 0), out_format=QFormat(16, 0), ranges="sim",
+                       u_sim=u, guard_bits=1)
+
+
 @functools.cache
 def build_fixed_controller() -> LinearRealization:
     """The H∞ controller ``K2d`` in counts as the toolchain's fixed-point state space.
 
     24-bit states and coefficients, 62-bit accumulators, inputs Q23.0 (encoder counts),
-    outputs Q15.0 (DAC counts, saturating); modal coordinates (``form="auto"`` picks the form
-    whose quantized poles move least), ranges from :func:`_range_excitation` with one guard bit.
+    outputs Q15.0 (DAC counts, saturating); the canonical modal coordinates of
+    :func:`canonical_counts` (``form="given"``), ranges from :func:`_range_excitation` with one
+    guard bit; built with one BLAS thread.
     """
-    from controllers.fixedpoint import QFormat, state_space
-    from rigs.cmg.design import controller_in_counts
-
-    k = controller_in_counts(hinf_design().K2d)
-    return state_space(k, form="auto", word=24, coef_word=24, acc_word=62,
-                       in_format=QFormat(24, 0), out_format=QFormat(16, 0), ranges="sim",
-                       u_sim=_range_excitation(hinf_design()), guard_bits=1)
+    k, _, u = canonical_counts()
+    with _one_blas_thread():
+        return realize(k, u)
 
 
 #: Modules whose source computes the controller (part of the design cache key).
@@ -179,6 +241,12 @@ DESIGN_MODULES = (
 
 
 def _build_payload() -> dict[str, Any]:
+    """The payload, computed with one BLAS thread (module docstring)."""
+    with _one_blas_thread():
+        return _payload()
+
+
+def _payload() -> dict[str, Any]:
     import numpy as np
 
     from controllers.fixedpoint.program_io import program_to_dict
@@ -211,7 +279,7 @@ def _design_facts(real: LinearRealization) -> dict[str, Any]:
         "removed_poles": [[float(p.real), float(p.imag)] for p in np.asarray(d.removed_poles)],
         "Ts_s": float(d.Ts), "discretization": "tustin",
         "prewarp_rad_s": float(d.omega_nut),
-        "realization": realization_facts(real),
+        "realization": {**realization_facts(real), "modal": canonical_counts()[1]},
     }
 
 
