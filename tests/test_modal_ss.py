@@ -69,7 +69,8 @@ def test_one_ulp_changes_move_the_realization_by_round_off() -> None:
     for _ in range(4):
         a = np.asarray(s.A).copy()
         step = rng.integers(-1, 2, a.shape)
-        a = np.where(step > 0, np.nextafter(a, np.inf), np.where(step < 0, np.nextafter(a, -np.inf), a))
+        a = np.where(step > 0, np.nextafter(a, np.inf),
+                     np.where(step < 0, np.nextafter(a, -np.inf), a))
         again, _ = modal_ss(ct.ss(a, s.B, s.C, s.D, s.dt))
         for name in ("A", "B", "C"):
             x, y = np.asarray(getattr(ref, name)), np.asarray(getattr(again, name))
@@ -93,7 +94,7 @@ def test_rules_of_the_canonical_form() -> None:
 def test_refuses_what_it_cannot_make_canonical(bad: str) -> None:
     with pytest.raises(ConfigError):
         if bad == "type":
-            modal_ss(ct.tf([1], [1, 0.5], 0.01))  # type: ignore[arg-type]
+            modal_ss(ct.tf([1], [1, 0.5], 0.01))
         elif bad == "rtol":
             modal_ss(_system(), cluster_rtol=0.0)
         else:  # two complex pairs 1e-3 apart: one cluster holding complex eigenvalues

@@ -16,9 +16,30 @@ Procedure (ticks counted from ARM; the firmware's own schedule, ``AUTO`` = 1):
 4. References ``REF1``/``REF2`` (Q15.16 rad, absolute gimbal angles) take effect when written.
 
 Controller realization: ``CTRL`` = 0 runs the 11-state controller as the fixed-point
-toolchain's scaled modal state space (24-bit words, 24-bit coefficients, 62-bit accumulators,
-integer only in the tick); ``CTRL`` = 1 runs the same deviation form in floats (double), for
-comparison. A change applies at the next switch to H∞.
+toolchain's scaled state space (24-bit words, 24-bit coefficients, 62-bit accumulators,
+integer only in the tick) in **canonical block-modal coordinates**
+(:func:`controllers.minreal.modal_ss`, then ``form="given"``); ``CTRL`` = 1 runs the same
+deviation form in floats (double), for comparison. A change applies at the next switch to H∞.
+
+Why canonical (2026-12-17): the toolchain's own modal form took the eigensolver's eigenvectors
+as they came, and ``K2d`` has a double eigenvalue at z = 1 (the two integrators of W1, an
+eigenspace in which any basis is an eigenbasis), two pairs of near-coincident poles (the
+notch weight's 0.95673 / 0.91529 next to K∞'s 0.95566 / 0.91540, the first of each nearly
+unobservable: its output coefficient a small difference of large ones) and decoupled channels
+whose structural zeros come out as round-off (1e-16..1e-35), which the 62-bit accumulators
+keep as terms. A one-ulp change of ``K2d`` (another CPU, another BLAS path) then rotated the
+integrators' basis, flipped eigenvector signs, moved the nearly unobservable coefficients by
+~1e-7 of themselves and made round-off terms appear or vanish: 40–45 of ~60 integers changed
+(the number of terms 50–67, coefficients by up to 1e8 counts) in random one-ulp trials,
+though the builds on this machine agreed by luck. The canonical coordinates fix each of those
+choices by a rule (the integrators' basis by their B columns, exactly 1.0 on the diagonal;
+near-coincident poles as one 2×2 block in an orthonormal basis; signs and complex phases by
+the first significant B entry; round-off of structural zeros set to 0: 43 terms), the states
+are pre-scaled to their bounds over :func:`_range_excitation` (the toolchain's rescale is then
+the identity to round-off, so the exact 1.0 stays a power of two), and the whole build runs on
+one BLAS thread (``threadpoolctl``), like the UGV's. A one-ulp change now moves the float
+coefficients by < 1e-3 of a coefficient LSB and no integer (``tests/test_cmg_design_threads.py``;
+``benchmarks/bench_design_threads.py --ulp-trials``).
 
 Bad input: ``REF1``/``REF2`` outside the gimbal travel allowed here (θ1 ±1.0 rad, θ2 ±0.6 rad;
 assumption A: the paper gives no travel; θ2 is kept well inside the ECP gimbal-2 stops and
@@ -287,8 +308,8 @@ def _design_facts(real: LinearRealization) -> dict[str, Any]:
 def controller_payload() -> dict[str, Any]:
     """The fixed-point program and the float twin's matrices, from the design cache.
 
-    Building them (H∞ synthesis, the float run of the procedure for the ranges, the modal
-    realization) takes seconds and python-control; the cache (:mod:`controllers.cache`) keys
+    Building them (H∞ synthesis, the float run of the procedure for the ranges, the canonical
+    modal realization) takes seconds and python-control; the cache (:mod:`controllers.cache`) keys
     them by the sample period, the library versions and the design code's digest.
     """
     res = cached_design("cmg_hinf", {"Ts": TS}, DESIGN_MODULES, _build_payload)

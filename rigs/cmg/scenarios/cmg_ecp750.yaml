@@ -1,7 +1,8 @@
 # ECP Model 750 control-moment gyroscope, the procedure of seed paper 001 (§4–5) on the bus:
 # the CMG controller node (firmware cmg_controller) spins the rotor to 400 rpm with an integer
 # PI while gimbals 1 and 2 are braked, releases the brakes at 10 s (once at speed), switches
-# bumplessly to the H∞ loop-shaping controller (fixed point, 24-bit modal state space) at 15 s;
+# bumplessly to the H∞ loop-shaping controller (fixed point, 24-bit state space in canonical
+# block-modal coordinates, rigs/cmg/firmware.py) at 15 s;
 # the ground station then steps the θ1 reference to 0.3 rad at 17 s and θ2 to 0.2 rad at 25 s,
 # and two disturbance-torque pulses hit gimbal 1 (33 s) and gimbal 2 (39 s).
 # Ts = 4.42 ms (ECP executive default; rate_hz = 1/Ts).
@@ -51,8 +52,9 @@ checks:
   # 0.02 N·m·0.5 s on gimbal 2 (impulse 0.01 N·m·s on ~0.069 kg·m²: 0.15 rad/s free) → ~60 mrad,
   # θ2 being held only through the rotor's reaction torque T4: limit 0.1 rad
   dist_peak_rad: 0.1
-  # 24-bit modal realization: open-loop DAC error <= 2 counts on the same inputs; closed loop
-  # the float twin (same firmware, float H∞, in process) differs by 35 µrad at most: 0.5 mrad
+  # 24-bit canonical modal realization: open-loop DAC error <= 2 counts on the same inputs;
+  # closed loop the float twin (same firmware, float H∞, in process) differs by 37 µrad at
+  # most (2026-12-17; 32 µrad with the toolchain's own modal form before): 0.5 mrad
   fixed_vs_float_rad: 0.0005
   # bumpless: the speed loop's last command is held, H∞ starts at zero deviation
   switch_jump_dac: 200
