@@ -16,9 +16,30 @@ Procedure (ticks counted from ARM; the firmware's own schedule, ``AUTO`` = 1):
 4. References ``REF1``/``REF2`` (Q15.16 rad, absolute gimbal angles) take effect when written.
 
 Controller realization: ``CTRL`` = 0 runs the 11-state controller as the fixed-point
-toolchain's scaled modal state space (24-bit words, 24-bit coefficients, 62-bit accumulators,
-integer only in the tick); ``CTRL`` = 1 runs the same deviation form in floats (double), for
-comparison. A change applies at the next switch to H∞.
+toolchain's scaled state space (24-bit words, 24-bit coefficients, 62-bit accumulators,
+integer only in the tick) in **canonical block-modal coordinates**
+(:func:`controllers.minreal.modal_ss`, then ``form="given"``); ``CTRL`` = 1 runs the same
+deviation form in floats (double), for comparison. A change applies at the next switch to H∞.
+
+Why canonical (2026-12-17): the toolchain's own modal form took the eigensolver's eigenvectors
+as they came, and ``K2d`` has a double eigenvalue at z = 1 (the two integrators of W1, an
+eigenspace in which any basis is an eigenbasis), two pairs of near-coincident poles (the
+notch weight's 0.95673 / 0.91529 next to K∞'s 0.95566 / 0.91540, the first of each nearly
+unobservable: its output coefficient a small difference of large ones) and decoupled channels
+whose structural zeros come out as round-off (1e-16..1e-35), which the 62-bit accumulators
+keep as terms. A one-ulp change of ``K2d`` (another CPU, another BLAS path) then rotated the
+integrators' basis, flipped eigenvector signs, moved the nearly unobservable coefficients by
+~1e-7 of themselves and made round-off terms appear or vanish: 40–45 of ~60 integers changed
+(the number of terms 50–67, coefficients by up to 1e8 counts) in random one-ulp trials,
+though the builds on this machine agreed by luck. The canonical coordinates fix each of those
+choices by a rule (the integrators' basis by their B columns, exactly 1.0 on the diagonal;
+near-coincident poles as one 2×2 block in an orthonormal basis; signs and complex phases by
+the first significant B entry; round-off of structural zeros set to 0: 43 terms), the states
+are pre-scaled to their bounds over :func:`_range_excitation` (the toolchain's rescale is then
+the identity to round-off, so the exact 1.0 stays a power of two), and the whole build runs on
+one BLAS thread (``threadpoolctl``), like the UGV's. A one-ulp change now moves the float
+coefficients by < 1e-3 of a coefficient LSB and no integer (``tests/test_cmg_design_threads.py``;
+``benchmarks/bench_design_threads.py --ulp-trials``).
 
 Bad input: ``REF1``/``REF2`` outside the gimbal travel allowed here (θ1 ±1.0 rad, θ2 ±0.6 rad;
 assumption A: the paper gives no travel; θ2 is kept well inside the ECP gimbal-2 stops and
@@ -37,6 +58,7 @@ import enum
 import functools
 import math
 from collections.abc import Sequence
+from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any
 
 from controllers.cache import cached_design
@@ -56,6 +78,7 @@ from hil.protocol.codec import Frame
 from rigs.cmg.params import RPM, TS, CMGParams
 
 if TYPE_CHECKING:  # design time: numpy, python-control, scipy (a node runs the cached program)
+    import control as ct
     import numpy as np
 
     from controllers.fixedpoint.realizations import LinearRealization
@@ -69,8 +92,11 @@ __all__ = [
     "CMGController",
     "CMGMode",
     "build_fixed_controller",
+    "canonical_coordinates",
+    "canonical_counts",
     "controller_payload",
     "hinf_design",
+    "realize",
     "rpm_from_counts",
 ]
 
@@ -130,7 +156,18 @@ def hinf_design() -> CMGHinfDesign:
     """The paper's H∞ design at 400 rpm, Ts = 4.42 ms (computed once per process)."""
     from rigs.cmg.design import cmg_hinf_design
 
-    return cmg_hinf_design(Ts=TS)
+    with _one_blas_thread():
+        return cmg_hinf_design(Ts=TS)
+
+
+def _one_blas_thread() -> AbstractContextManager[object]:
+    """A context running OpenBLAS (numpy's and scipy's) on one thread: the design's floats
+    must not depend on the thread count (module docstring, "Controller realization")."""
+    import scipy.linalg  # noqa: F401  (load scipy's OpenBLAS before limiting its pool)
+    from threadpoolctl import threadpool_limits
+
+    limit: AbstractContextManager[object] = threadpool_limits(limits=1, user_api="blas")
+    return limit
 
 
 def _range_excitation(design: CMGHinfDesign) -> np.ndarray:
@@ -151,21 +188,67 @@ def _range_excitation(design: CMGHinfDesign) -> np.ndarray:
     return np.asarray(u * scale, dtype=float)
 
 
+def canonical_coordinates(k: ct.StateSpace, u: np.ndarray
+                          ) -> tuple[ct.StateSpace, dict[str, Any]]:
+    """``k`` (the controller in counts) in canonical block-modal coordinates
+    (:func:`controllers.minreal.modal_ss`), each state scaled to its bound over the input
+    sequence ``u`` (counts, shape (n, 4)), and the modal facts. The scaling makes the
+    toolchain's own rescale the identity to round-off (so the integrators' exact 1.0 stays a
+    power of two, whatever the last bits of the bounds)."""
+    import control as ct
+    import numpy as np
+
+    from controllers.minreal import modal_ss
+
+    km, facts = modal_ss(k)
+    a, b, c, d = (np.asarray(m, dtype=float) for m in (km.A, km.B, km.C, km.D))
+    x = np.zeros(a.shape[0])
+    bx = np.zeros(a.shape[0])
+    for uk in u:
+        x = a @ x + b @ uk
+        bx = np.maximum(bx, np.abs(x))
+    s = np.where(bx > 0.0, bx, 1.0)
+    a2 = a * s[None, :] / s[:, None]
+    np.fill_diagonal(a2, np.diag(a))  # a diagonal similarity leaves the diagonal as it is
+    return ct.ss(a2, b / s[:, None], c * s[None, :], d, km.dt), facts
+
+
+@functools.cache
+def canonical_counts() -> tuple[ct.StateSpace, dict[str, Any], np.ndarray]:
+    """:func:`canonical_coordinates` of the design's ``K2d`` in counts over
+    :func:`_range_excitation`, with the excitation (once per process, one BLAS thread)."""
+    from rigs.cmg.design import controller_in_counts
+
+    with _one_blas_thread():
+        design = hinf_design()
+        u = _range_excitation(design)
+        k, facts = canonical_coordinates(controller_in_counts(design.K2d), u)
+    return k, facts, u
+
+
+def realize(k: ct.StateSpace, u: np.ndarray) -> LinearRealization:
+    """The toolchain's fixed-point state space of ``k`` in the coordinates it is given
+    (24-bit states and coefficients, 62-bit accumulators, inputs Q23.0, outputs Q15.0
+    saturating, ranges over ``u`` with one guard bit)."""
+    from controllers.fixedpoint import QFormat, state_space
+
+    return state_space(k, form="given", word=24, coef_word=24, acc_word=62,
+                       in_format=QFormat(24, 0), out_format=QFormat(16, 0), ranges="sim",
+                       u_sim=u, guard_bits=1)
+
+
 @functools.cache
 def build_fixed_controller() -> LinearRealization:
     """The H∞ controller ``K2d`` in counts as the toolchain's fixed-point state space.
 
     24-bit states and coefficients, 62-bit accumulators, inputs Q23.0 (encoder counts),
-    outputs Q15.0 (DAC counts, saturating); modal coordinates (``form="auto"`` picks the form
-    whose quantized poles move least), ranges from :func:`_range_excitation` with one guard bit.
+    outputs Q15.0 (DAC counts, saturating); the canonical modal coordinates of
+    :func:`canonical_counts` (``form="given"``), ranges from :func:`_range_excitation` with one
+    guard bit; built with one BLAS thread.
     """
-    from controllers.fixedpoint import QFormat, state_space
-    from rigs.cmg.design import controller_in_counts
-
-    k = controller_in_counts(hinf_design().K2d)
-    return state_space(k, form="auto", word=24, coef_word=24, acc_word=62,
-                       in_format=QFormat(24, 0), out_format=QFormat(16, 0), ranges="sim",
-                       u_sim=_range_excitation(hinf_design()), guard_bits=1)
+    k, _, u = canonical_counts()
+    with _one_blas_thread():
+        return realize(k, u)
 
 
 #: Modules whose source computes the controller (part of the design cache key).
@@ -179,6 +262,12 @@ DESIGN_MODULES = (
 
 
 def _build_payload() -> dict[str, Any]:
+    """The payload, computed with one BLAS thread (module docstring)."""
+    with _one_blas_thread():
+        return _payload()
+
+
+def _payload() -> dict[str, Any]:
     import numpy as np
 
     from controllers.fixedpoint.program_io import program_to_dict
@@ -211,7 +300,7 @@ def _design_facts(real: LinearRealization) -> dict[str, Any]:
         "removed_poles": [[float(p.real), float(p.imag)] for p in np.asarray(d.removed_poles)],
         "Ts_s": float(d.Ts), "discretization": "tustin",
         "prewarp_rad_s": float(d.omega_nut),
-        "realization": realization_facts(real),
+        "realization": {**realization_facts(real), "modal": canonical_counts()[1]},
     }
 
 
@@ -219,8 +308,8 @@ def _design_facts(real: LinearRealization) -> dict[str, Any]:
 def controller_payload() -> dict[str, Any]:
     """The fixed-point program and the float twin's matrices, from the design cache.
 
-    Building them (H∞ synthesis, the float run of the procedure for the ranges, the modal
-    realization) takes seconds and python-control; the cache (:mod:`controllers.cache`) keys
+    Building them (H∞ synthesis, the float run of the procedure for the ranges, the canonical
+    modal realization) takes seconds and python-control; the cache (:mod:`controllers.cache`) keys
     them by the sample period, the library versions and the design code's digest.
     """
     res = cached_design("cmg_hinf", {"Ts": TS}, DESIGN_MODULES, _build_payload)
