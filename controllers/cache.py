@@ -21,10 +21,12 @@ with one thread and 2.3 s more wall (``benchmarks/bench_design_threads.py``, 202
 ~2; docs/benchmarks.md).
 
 The thread count is **not** part of the key: a design whose numbers would depend on it must
-not depend on it. The UGV build runs on one BLAS thread whatever this variable says, in a
-well-conditioned realization (:mod:`rigs.ugv.realize`); the CMG build gave the same payload
-with 1 and 2 threads and pinned (2026-12-17). ``tests/test_ugv_design_threads.py`` checks
-the UGV one in fresh processes.
+not depend on it. The UGV and CMG builds run on one BLAS thread whatever this variable says,
+each in a realization whose integers do not move under last-bit changes (the UGV's canonical
+balanced one, :mod:`rigs.ugv.realize`; the CMG's canonical modal one,
+:func:`rigs.cmg.firmware.canonical_coordinates`). ``tests/test_ugv_design_threads.py`` and
+``tests/test_cmg_design_threads.py`` check each in fresh processes (default threads, one
+thread, pinned to one CPU).
 """
 
 from __future__ import annotations
