@@ -195,7 +195,11 @@ def quantize_statement(
     tgt = formats[fs.target]
     cmax = (1 << (coef_word - 1)) - 1
     a = tgt.frac + (acc_word - tgt.word)
-    regular = [(src, w, nm) for src, w, nm in fs.terms if w != 0.0 and _is_pow2(w) is None]
+    finest = math.ldexp(1.0, -a)  # one LSB of the finest accumulator this target allows
+    # a term below one LSB of the finest accumulator is dropped below (and would overflow
+    # ``log2`` here when its coefficient is a subnormal round-off, ~1e-310): it never sets ``a``
+    regular = [(src, w, nm) for src, w, nm in fs.terms if w != 0.0 and _is_pow2(w) is None
+               and abs(w) * max(-formats[src].min_value, formats[src].max_value) >= finest]
     for src, w, _ in regular:
         k = formats[src].frac + math.floor(math.log2(cmax / abs(w)))
         while abs(round(math.ldexp(w, k - formats[src].frac))) > cmax:
