@@ -44,8 +44,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import can
-
 from firmware_sim.runner import (
     LOCKSTEP_POLL_S,
     NodeRunner,
@@ -106,23 +104,6 @@ def parse_host_nodes(texts: Sequence[str], options: Mapping[int, Mapping[str, An
     return specs
 
 
-def _take(bus: can.BusABC) -> tuple[can.Message | None, bool]:
-    """One frame from ``bus`` without waiting: (frame or None, whether the bus had one).
-
-    python-can's ``recv(timeout=0)`` answers None after a frame its software filter dropped,
-    though more frames may wait in the bus's own buffer (a hilmesh bus reads many records per
-    read, and its descriptor is then no longer readable); so this calls the backend's
-    ``_recv_internal`` and applies the filter as ``recv`` does, and a dropped frame is told
-    apart from an empty bus.
-    """
-    msg, already_filtered = bus._recv_internal(timeout=0.0)
-    if msg is None:
-        return None, False
-    if already_filtered or bus._matches_filters(msg):
-        return msg, True
-    return None, True
-
-
 class NodeHost:
     """Several lockstep :class:`NodeRunner` in one loop (see the module doc).
 
@@ -169,12 +150,13 @@ class NodeHost:
                     r, bus = runners[i], runners[i].bus
                     taken = 0
                     while taken < BATCH:
-                        msg, had = _take(bus)
-                        if not had:
+                        # None: no accepted frame left (a hilmesh bus skips the frames its
+                        # filters reject within the call; hilbus reads one datagram a call)
+                        msg = bus.recv(timeout=0.0)
+                        if msg is None:
                             break
                         taken += 1
-                        if msg is not None:
-                            r.lockstep_poll(msg)
+                        r.lockstep_poll(msg)
                     else:
                         pending.add(i)
                     if taken:

@@ -37,8 +37,12 @@ and every joining bus first removes the members whose owner PID is dead and any 
 slot owns (what a SIGKILLed member leaves behind), so the directory does not fill up.
 
 **Filters** are published in the member's slot, so senders skip members that would drop the
-frame — a process is never woken for a frame it does not want. python-can's software filter
-still runs on receive (covers frames written before a filter change).
+frame — a process is never woken for a frame it does not want. A sender computes once per
+arbitration ID which members take it (until the member table or a filter changes). The
+receiving bus applies its filters itself, as python-can's software filter would (that covers
+frames written before a filter change): a record the filters reject is skipped and the next
+buffered one is looked at in the same call, so ``recv(timeout=0)`` returns None only when no
+accepted frame is buffered — a ``select`` on :meth:`MeshBus.fileno` then wakes for the next.
 
 Why by hand: no library offers an inter-process CAN bus with a global order and counted
 drops; python-can's ``virtual`` bus is in-process only and has no global order across
@@ -55,6 +59,7 @@ import fcntl
 import mmap
 import os
 import secrets
+import select
 import struct
 import threading
 import time
@@ -86,7 +91,6 @@ from hil.bus.wire import (
     flags_of,
     message_of,
     payload_of,
-    wait_readable,
 )
 
 __all__ = ["MAX_MEMBERS", "MeshBus", "MeshChannel"]
@@ -109,7 +113,11 @@ _REGISTRY_SIZE = REGISTRY_SIZE
 # frame record: flags, length field, sender slot, pad, arbitration id, global seq, sender's
 # monotonic time (ns); then the data bytes (0..64; none for remote frames)
 _REC = struct.Struct("<BBBxIQq")
+_REC_SIZE = _REC.size
 _READ_BYTES = 1 << 16
+#: most arbitration IDs a bus keeps a routing / filter verdict for (then it starts afresh)
+_CACHE_IDS = 4096
+_FOREVER_S = 3600.0  # a receive with no deadline waits in slices of this, s
 
 _Filters = tuple[tuple[int, int, int], ...] | None
 
@@ -120,6 +128,11 @@ def _accepts(filters: _Filters, arb: int, flags: int) -> bool:
     ext = 2 if flags & F_EXTENDED else 1
     return any(arb & mask == can_id & mask and (want == 0 or want == ext)
                for can_id, mask, want in filters)
+
+
+def _id_key(arb: int, flags: int) -> int:
+    """One int per (arbitration ID, extended, FD): the key of the per-ID caches."""
+    return arb | (flags & (F_EXTENDED | F_FD)) << 32
 
 
 class _Peer:
@@ -165,6 +178,10 @@ class MeshBus(can.BusABC):
         self._tx_lock = threading.Lock()  # flock is per open file: threads need their own
         self._peers: list[_Peer] = []
         self._gen = -1
+        # sender: id key → the peers whose filters take it (cleared with the member table)
+        self._routes: dict[int, tuple[_Peer, ...]] = {}
+        # receiver: id key → whether this bus's filters (and fd setting) take it
+        self._takes: dict[int, bool] = {}
         self._buf = b""
         self._pos = 0
         self._lock_fd = self._rfd = self._wfd = -1
@@ -321,6 +338,7 @@ class MeshBus(can.BusABC):
         for gone in old.values():
             os.close(gone.fd)
         self._peers = peers
+        self._routes = {}
         self._gen = _U64.unpack_from(mm, _GEN_OFFSET)[0]
 
     @property
@@ -333,6 +351,7 @@ class MeshBus(can.BusABC):
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
         """Publish ``filters`` so senders skip frames this bus would drop."""
+        self._takes = {}
         if self._closed or self._mm is None:
             return
         items = list(filters or ())
@@ -370,6 +389,7 @@ class MeshBus(can.BusABC):
             raise can.CanOperationError(str(exc)) from exc
         flags = flags_of(msg)
         arb = msg.arbitration_id
+        key = _id_key(arb, flags)
         mm = self._mm
         assert mm is not None
         with self._tx_lock:
@@ -377,13 +397,14 @@ class MeshBus(can.BusABC):
             try:
                 if _U64.unpack_from(mm, _GEN_OFFSET)[0] != self._gen:
                     self._refresh()
+                route = self._routes.get(key)
+                if route is None:
+                    route = self._route(key, arb, flags)
                 seq = _U64.unpack_from(mm, _SEQ_OFFSET)[0] + 1
                 _U64.pack_into(mm, _SEQ_OFFSET, seq)
                 rec = _REC.pack(flags, length, self._slot, arb, seq, time.monotonic_ns()) + data
                 dead: list[_Peer] = []
-                for peer in self._peers:
-                    if peer.filters is not None and not _accepts(peer.filters, arb, flags):
-                        continue
+                for peer in route:
                     try:
                         os.write(peer.fd, rec)
                     except BlockingIOError:  # that member's FIFO is full: its loss, counted
@@ -399,35 +420,104 @@ class MeshBus(can.BusABC):
             finally:
                 fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
 
+    def _route(self, key: int, arb: int, flags: int) -> tuple[_Peer, ...]:
+        """The peers whose published filters take frames of ``key`` (channel lock held)."""
+        if len(self._routes) >= _CACHE_IDS:
+            self._routes = {}
+        route = self._routes[key] = tuple(p for p in self._peers
+                                          if _accepts(p.filters, arb, flags))
+        return route
+
+    def _take(self, key: int, arb: int, flags: int) -> bool:
+        """Whether this bus keeps frames of ``key``: python-can's filter semantics
+        (:meth:`can.BusABC._matches_filters`), and no FD frame on a bus opened with
+        ``fd=False``."""
+        if len(self._takes) >= _CACHE_IDS:
+            self._takes = {}
+        ok = not (flags & F_FD and not self._fd)
+        filters = self._filters
+        if ok and filters is not None:
+            ext = bool(flags & F_EXTENDED)
+            ok = any(("extended" not in f or f["extended"] == ext)
+                     and (f["can_id"] ^ arb) & f["can_mask"] == 0 for f in filters)
+        self._takes[key] = ok
+        return ok
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next frame this bus's filters accept, waiting up to ``timeout`` s (None: for
+        ever; 0: only what is already there); None when none came in time.
+
+        As :meth:`can.BusABC.recv`, without its second pass: the filters are applied here,
+        to every buffered record (see the module doc), so None means no accepted frame is
+        waiting.
+
+        :raises can.CanOperationError: the bus is shut down, or the FIFO cannot be read.
+        """
+        return self._next(timeout)
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self._next(timeout), True
+
+    def _next(self, timeout: float | None) -> can.Message | None:
         if self._closed:
             raise can.CanOperationError("hilmesh bus is shut down")
-        deadline = None if timeout is None else time.monotonic_ns() + int(timeout * 1e9)
+        takes = self._takes
+        deadline = -1  # computed on the first wait (-1: not yet)
         while True:
             buf, pos = self._buf, self._pos
-            if len(buf) - pos >= _REC.size:
+            size = len(buf)
+            while size - pos >= _REC_SIZE:
                 flags, length, sender, arb, seq, _ = _REC.unpack_from(buf, pos)
-                n = 0 if flags & F_REMOTE else length  # remote frame: no data bytes
-                end = pos + _REC.size + n
-                if end <= len(buf):
+                end = pos + _REC_SIZE + (0 if flags & F_REMOTE else length)  # remote: no data
+                if end > size:
+                    break  # the rest of this record is still in the FIFO
+                self.last_seq = seq
+                key = arb | (flags & (F_EXTENDED | F_FD)) << 32
+                ok = takes.get(key)
+                if ok is None:
+                    ok = self._take(key, arb, flags)
+                    takes = self._takes
+                if ok:
                     self._pos = end
-                    self.last_seq = seq
-                    if flags & F_FD and not self._fd:
-                        continue
-                    own = sender == self._slot
-                    return message_of(flags, length, arb, buf[pos + _REC.size:end],
-                                      channel=self.channel, is_rx=not own), False
+                    return message_of(flags, length, arb, buf[pos + _REC_SIZE:end],
+                                      channel=self.channel, is_rx=sender != self._slot)
+                pos = end
+            self._pos = pos
+            if timeout != 0:
+                # nothing buffered: wait first (in a ping-pong the FIFO is empty by now; a
+                # read first would mostly fail, at the price of an exception)
+                if deadline == -1:
+                    deadline = 0 if timeout is None else time.monotonic_ns() + int(timeout * 1e9)
+                if not self._wait(deadline):
+                    return None
             try:
                 chunk = os.read(self._rfd, _READ_BYTES)
             except BlockingIOError:
-                if not wait_readable(self._rfd, deadline, "hilmesh"):
-                    return None, False
+                if timeout == 0:
+                    return None
                 continue
             except OSError as exc:
                 raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc
             # a read may end inside a record (the pipe holds more than one read): keep the rest
-            self._buf = buf[pos:] + chunk if pos < len(buf) else chunk
+            self._buf = buf[pos:] + chunk if pos < size else chunk
             self._pos = 0
+
+    def _wait(self, deadline_ns: int) -> bool:
+        """Wait until the FIFO is readable (True) or the monotonic ``deadline_ns`` passes
+        (False; 0: no deadline). ``select``: its timeout has µs resolution (``poll`` rounds
+        up to whole ms)."""
+        while True:
+            if deadline_ns:
+                left = (deadline_ns - time.monotonic_ns()) / 1e9
+                if left <= 0:
+                    return False
+            else:
+                left = _FOREVER_S
+            try:
+                if select.select([self._rfd], [], [], left)[0]:
+                    return True
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc
 
     # --- closing --------------------------------------------------------------------------
     def _release(self) -> None:

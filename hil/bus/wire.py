@@ -23,6 +23,8 @@ F_FD = 0x08
 F_BRS = 0x10
 F_ESI = 0x20
 
+_new_message = can.Message.__new__
+
 
 def flags_of(msg: can.Message) -> int:
     """The flag bits of ``msg``."""
@@ -50,23 +52,32 @@ def payload_of(msg: can.Message) -> tuple[bytes, int]:
 
 def message_of(flags: int, length: int, arb: int, data: bytes, *, channel: str,
                is_rx: bool) -> can.Message:
-    """A received :class:`can.Message` (timestamp: now on the monotonic clock, s)."""
-    remote = bool(flags & F_REMOTE)
-    return can.Message(
-        timestamp=time.monotonic_ns() / 1e9,
-        arbitration_id=arb,
-        is_extended_id=bool(flags & F_EXTENDED),
-        is_remote_frame=remote,
-        is_error_frame=bool(flags & F_ERROR),
-        is_fd=bool(flags & F_FD),
-        bitrate_switch=bool(flags & F_BRS),
-        error_state_indicator=bool(flags & F_ESI),
-        dlc=length if remote else None,
-        data=None if remote else data,
-        channel=channel,
-        is_rx=is_rx,
-        check=False,
-    )
+    """A received :class:`can.Message` (timestamp: now on the monotonic clock, s).
+
+    Built without :class:`can.Message`'s constructor (it costs about 3 µs a frame, most of a
+    receive): the same attributes, set directly, as ``can.Message(..., check=False)`` sets
+    them (``data`` a new :class:`bytearray`, empty for a remote frame; ``dlc`` its length, the
+    length field for a remote frame).
+    """
+    msg = _new_message(can.Message)
+    msg.timestamp = time.monotonic_ns() / 1e9
+    msg.arbitration_id = arb
+    msg.is_extended_id = bool(flags & F_EXTENDED)
+    msg.is_error_frame = bool(flags & F_ERROR)
+    msg.channel = channel
+    msg.is_fd = bool(flags & F_FD)
+    msg.is_rx = is_rx
+    msg.bitrate_switch = bool(flags & F_BRS)
+    msg.error_state_indicator = bool(flags & F_ESI)
+    if flags & F_REMOTE:
+        msg.is_remote_frame = True
+        msg.data = bytearray()
+        msg.dlc = length
+    else:
+        msg.is_remote_frame = False
+        msg.data = bytearray(data)
+        msg.dlc = len(data)
+    return msg
 
 
 def wait_readable(fd: int, deadline_ns: int | None, what: str) -> bool:
