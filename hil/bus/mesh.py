@@ -20,20 +20,14 @@ A channel is a directory ``<runtime dir>/hilmesh-<uid>/<channel>/`` (see
 - ``registry``: a small memory-mapped table — a header (generation, global sequence number)
   and one slot per member (its PID, a random token, its filters and its drop counter);
 - ``m-<slot>-<token>.fifo``: each member's receive queue, a named pipe (FIFO) grown to 1 MiB
-  (``F_SETPIPE_SZ``; about 32,000 classic frames);
-- ``b-<slot>-<token>.fifo``: each member's bell, the FIFO it sleeps on (one byte per frame).
+  (``F_SETPIPE_SZ``; about 32,000 classic frames).
 
 **Send**: under the channel lock the sender takes the next global sequence number and writes the
 frame record (at most 88 bytes, well under ``PIPE_BUF``, so the kernel writes it whole or not at
 all) to the FIFO of every member whose filters accept it — its own too, with
 ``receive_own_messages``. All writes of one frame happen inside the lock, so **every receiver
 sees the frames in the same total order**, as bus arbitration gives: lockstep runs are
-deterministic. Then, with the lock released, it rings each of those members' bells: a
-receiver sleeps on its bell, not on its queue, so it is not woken while the sender still holds
-the lock. (Woken by the record itself, a lockstep peer would often run at once, answer, and
-block on the lock its waker still held: measured 2026-12-17 in a motor run, 40 % of the sends
-found the lock taken, each costing two more context switches.) A receiver empties its bell
-before it reads its queue, so a record it has not read always has a bell byte after it.
+deterministic.
 
 **No silent loss**: the writes never block (a slow receiver does not stall the bus, as a CAN
 controller with a full RX FIFO does not). A frame that does not fit in a member's FIFO is
@@ -75,8 +69,8 @@ from typing import Any
 import can
 
 from hil.bus.channel import init_channel_bus
+from hil.bus.loopback import LocalChannel
 from hil.bus.meshreg import (
-    FIFO_BYTES,
     HEADER,
     HEADER_SIZE,
     MAGIC,
@@ -85,11 +79,7 @@ from hil.bus.meshreg import (
     SLOT,
     SLOT_SIZE,
     VERSION,
-    MeshChannel,
-    bell_name,
     fifo_alive,
-    fifo_name,
-    grow_fifo,
     open_channel_lock,
     pid_alive,
     sweep_dead_channels,
@@ -103,10 +93,12 @@ from hil.bus.wire import (
     payload_of,
 )
 
-__all__ = ["FIFO_BYTES", "MAX_MEMBERS", "MeshBus", "MeshChannel"]
+__all__ = ["MAX_MEMBERS", "MeshBus", "MeshChannel"]
 
 #: Filters a member can publish to senders (more: senders send everything, the bus filters).
 MAX_FILTERS = 16
+#: Requested FIFO size, bytes (the kernel's ``pipe-max-size`` caps it; 1 MiB by default).
+FIFO_BYTES = 1 << 20
 
 # the registry's layout: :mod:`hil.bus.meshreg`
 _MAGIC, _VERSION, _HEADER, _HEADER_SIZE = MAGIC, VERSION, HEADER, HEADER_SIZE
@@ -144,10 +136,10 @@ def _id_key(arb: int, flags: int) -> int:
 
 
 class _Peer:
-    __slots__ = ("bell", "fd", "filters", "slot", "token")
+    __slots__ = ("fd", "filters", "slot", "token")
 
-    def __init__(self, slot: int, token: int, fd: int, bell: int, filters: _Filters) -> None:
-        self.slot, self.token, self.fd, self.bell, self.filters = slot, token, fd, bell, filters
+    def __init__(self, slot: int, token: int, fd: int, filters: _Filters) -> None:
+        self.slot, self.token, self.fd, self.filters = slot, token, fd, filters
 
 
 class MeshBus(can.BusABC):
@@ -192,10 +184,9 @@ class MeshBus(can.BusABC):
         self._takes: dict[int, bool] = {}
         self._buf = b""
         self._pos = 0
-        self._lock_fd = self._rfd = self._wfd = self._bell_r = self._bell_w = -1
+        self._lock_fd = self._rfd = self._wfd = -1
         self._mm: mmap.mmap | None = None
-        self._fifo = self._bell = ""
-        self._rung = False  # bell emptied and queue found empty since: sleep on the bell
+        self._fifo = ""
         #: members of dead processes removed when this bus joined
         self.reaped = 0
         #: channel directories with no live member removed when this bus joined
@@ -234,16 +225,12 @@ class MeshBus(can.BusABC):
             slot = self._free_slot()
             self._token = secrets.randbits(63)
             self._slot = slot
-            self._fifo = str(self._dir / fifo_name(slot, self._token))
-            self._bell = str(self._dir / bell_name(slot, self._token))
-            for path in (self._fifo, self._bell):
-                os.mkfifo(path, 0o600)
+            self._fifo = str(self._dir / f"m-{slot:02d}-{self._token:016x}.fifo")
+            os.mkfifo(self._fifo, 0o600)
             self._rfd = os.open(self._fifo, os.O_RDONLY | os.O_NONBLOCK)
-            self._bell_r = os.open(self._bell, os.O_RDONLY | os.O_NONBLOCK)
-            # our own writers: the FIFOs never read as closed, and they carry our own echo
+            # our own writer: the FIFO never reads as closed, and it carries our own echo
             self._wfd = os.open(self._fifo, os.O_WRONLY | os.O_NONBLOCK)
-            self._bell_w = os.open(self._bell, os.O_WRONLY | os.O_NONBLOCK)
-            grow_fifo(self._wfd)
+            _grow_fifo(self._wfd)
             mm = self._mm
             base = _HEADER_SIZE + slot * _SLOT_SIZE
             mm[base:base + _SLOT_SIZE] = bytes(_SLOT_SIZE)
@@ -268,11 +255,11 @@ class MeshBus(can.BusABC):
             if not state:
                 continue
             if pid_alive(pid) and _alive(self._dir, slot, token):
-                owned.update((fifo_name(slot, token), bell_name(slot, token)))
+                owned.add(f"m-{slot:02d}-{token:016x}.fifo")
                 continue
             self._vacate(slot, token)
             reaped += 1
-        for p in self._dir.glob("[mb]-*.fifo"):
+        for p in self._dir.glob("m-*.fifo"):
             if p.name not in owned:
                 with contextlib.suppress(OSError):
                     p.unlink()
@@ -302,9 +289,8 @@ class MeshBus(can.BusABC):
         if state and cur == token:
             self._mm[base] = 0
             self._bump()
-        for name in (fifo_name(slot, token), bell_name(slot, token)):
-            with contextlib.suppress(OSError):
-                os.unlink(self._dir / name)
+        with contextlib.suppress(OSError):
+            os.unlink(self._dir / f"m-{slot:02d}-{token:016x}.fifo")
 
     def _bump(self) -> None:
         assert self._mm is not None
@@ -338,27 +324,19 @@ class MeshBus(can.BusABC):
             peer = old.pop((slot, token), None)
             if peer is None:
                 if slot == self._slot:
-                    fd, bell = os.dup(self._wfd), os.dup(self._bell_w)
+                    fd = os.dup(self._wfd)
                 else:
                     try:
-                        fd = os.open(self._dir / fifo_name(slot, token),
+                        fd = os.open(self._dir / f"m-{slot:02d}-{token:016x}.fifo",
                                      os.O_WRONLY | os.O_NONBLOCK)
                     except OSError:  # ENXIO (no reader) / ENOENT: that member is gone
                         self._vacate(slot, token)
                         continue
-                    try:
-                        bell = os.open(self._dir / bell_name(slot, token),
-                                       os.O_WRONLY | os.O_NONBLOCK)
-                    except OSError:
-                        os.close(fd)
-                        self._vacate(slot, token)
-                        continue
-                peer = _Peer(slot, token, fd, bell, filters)
+                peer = _Peer(slot, token, fd, filters)
             peer.filters = filters
             peers.append(peer)
         for gone in old.values():
             os.close(gone.fd)
-            os.close(gone.bell)
         self._peers = peers
         self._routes = {}
         self._gen = _U64.unpack_from(mm, _GEN_OFFSET)[0]
@@ -391,9 +369,8 @@ class MeshBus(can.BusABC):
 
     # --- data ---------------------------------------------------------------------------
     def fileno(self) -> int:
-        """The bell's descriptor, readable when frames wait (:class:`can.Notifier`, asyncio,
-        ``select``)."""
-        return self._bell_r
+        """The receiving FIFO's descriptor (for :class:`can.Notifier` / asyncio)."""
+        return self._rfd
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send ``msg`` to every member of the channel; never blocks (``timeout`` unused: a
@@ -442,10 +419,6 @@ class MeshBus(can.BusABC):
                     self._vacate(peer.slot, peer.token)
             finally:
                 fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            for peer in route:  # the wake-ups, the lock released (see the module doc)
-                # full: it rings already; EPIPE: gone (reaped when a record fails)
-                with contextlib.suppress(OSError):
-                    os.write(peer.bell, b"\x01")
 
     def _route(self, key: int, arb: int, flags: int) -> tuple[_Peer, ...]:
         """The peers whose published filters take frames of ``key`` (channel lock held)."""
@@ -510,34 +483,27 @@ class MeshBus(can.BusABC):
                                       channel=self.channel, is_rx=sender != self._slot)
                 pos = end
             self._pos = pos
-            if self._rung:  # the queue was empty after the bell was emptied: wait for a bell
-                if timeout == 0:
-                    if not select.select([self._bell_r], [], [], 0)[0]:
-                        return None
-                else:
-                    if deadline == -1:
-                        deadline = (0 if timeout is None
-                                    else time.monotonic_ns() + int(timeout * 1e9))
-                    if not self._wait(deadline):
-                        return None
+            if timeout != 0:
+                # nothing buffered: wait first (in a ping-pong the FIFO is empty by now; a
+                # read first would mostly fail, at the price of an exception)
+                if deadline == -1:
+                    deadline = 0 if timeout is None else time.monotonic_ns() + int(timeout * 1e9)
+                if not self._wait(deadline):
+                    return None
             try:
-                with contextlib.suppress(BlockingIOError):
-                    os.read(self._bell_r, _READ_BYTES)  # first the bell, then the queue
                 chunk = os.read(self._rfd, _READ_BYTES)
             except BlockingIOError:
-                self._rung = True
                 if timeout == 0:
                     return None
                 continue
             except OSError as exc:
                 raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc
-            self._rung = False
             # a read may end inside a record (the pipe holds more than one read): keep the rest
             self._buf = buf[pos:] + chunk if pos < size else chunk
             self._pos = 0
 
     def _wait(self, deadline_ns: int) -> bool:
-        """Wait until the bell rings (True) or the monotonic ``deadline_ns`` passes
+        """Wait until the FIFO is readable (True) or the monotonic ``deadline_ns`` passes
         (False; 0: no deadline). ``select``: its timeout has µs resolution (``poll`` rounds
         up to whole ms)."""
         while True:
@@ -548,7 +514,7 @@ class MeshBus(can.BusABC):
             else:
                 left = _FOREVER_S
             try:
-                if select.select([self._bell_r], [], [], left)[0]:
+                if select.select([self._rfd], [], [], left)[0]:
                     return True
             except (OSError, ValueError) as exc:
                 raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc
@@ -557,16 +523,14 @@ class MeshBus(can.BusABC):
     def _release(self) -> None:
         for p in self._peers:
             os.close(p.fd)
-            os.close(p.bell)
         self._peers = []
-        for fd in (self._rfd, self._wfd, self._bell_r, self._bell_w):
+        for fd in (self._rfd, self._wfd):
             if fd >= 0:
                 os.close(fd)
-        self._rfd = self._wfd = self._bell_r = self._bell_w = -1
-        for path in (self._fifo, self._bell):
-            if path:
-                with contextlib.suppress(OSError):
-                    os.unlink(path)
+        self._rfd = self._wfd = -1
+        if self._fifo:
+            with contextlib.suppress(OSError):
+                os.unlink(self._fifo)
         if self._mm is not None:
             self._mm.close()
             self._mm = None
@@ -586,6 +550,66 @@ class MeshBus(can.BusABC):
         super().shutdown()
 
 
+def _grow_fifo(fd: int) -> None:
+    """Grow a FIFO towards :data:`FIFO_BYTES` (as far as ``pipe-max-size`` allows)."""
+    size = FIFO_BYTES
+    while size >= 1 << 16:
+        try:
+            fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+            return
+        except OSError:
+            size //= 2
+
+
 def _alive(directory: Path, slot: int, token: int) -> bool:
     """True when member ``slot``/``token`` still reads its FIFO."""
-    return fifo_alive(directory / fifo_name(slot, token))
+    return fifo_alive(directory / f"m-{slot:02d}-{token:016x}.fifo")
+
+
+class MeshChannel(LocalChannel):
+    """A fresh hilmesh channel for one run: its name, connection string and clean-up.
+
+    No process is started (members create the channel); :meth:`close` removes the channel's
+    files once every member has left. A context manager. ``conn`` carries ``runtime_dir`` when
+    one is given, so another process can join with it alone.
+
+    :param channel: channel name; default a fresh ``hil-<random>``.
+    :param runtime_dir: base directory (see :func:`channel_dir`).
+    """
+
+    interface = "hilmesh"
+
+    def __init__(self, channel: str | None = None, *,
+                 runtime_dir: str | os.PathLike[str] | None = None) -> None:
+        super().__init__(channel, runtime_dir=runtime_dir)
+        if self.runtime_dir is not None:
+            self.conn += f"?runtime_dir={self.runtime_dir}"
+
+    def members(self) -> list[tuple[int, int]]:
+        """``(slot, pid)`` of every registered member (members that died stay listed until a
+        sender notices; see the module doc)."""
+        try:
+            raw = (self.dir / "registry").read_bytes()
+        except FileNotFoundError:
+            return []
+        out = []
+        for slot in range(MAX_MEMBERS):
+            base = _HEADER_SIZE + slot * _SLOT_SIZE
+            if len(raw) >= base + _SLOT.size:
+                state, _, pid, _, _ = _SLOT.unpack_from(raw, base)
+                if state:
+                    out.append((slot, pid))
+        return out
+
+    def close(self) -> None:
+        """Remove the channel's files when no live member is left. Idempotent."""
+        d = self.dir
+        if not d.is_dir():
+            return
+        if any(p.name.endswith(".fifo") and fifo_alive(p) for p in d.iterdir()):
+            return
+        for p in d.iterdir():
+            with contextlib.suppress(OSError):
+                p.unlink()
+        with contextlib.suppress(OSError):
+            d.rmdir()
