@@ -5,15 +5,25 @@ Runs ``hil bench bus`` against ``virtual`` (in-process), ``remote`` (python-can-
 prints one JSON document with the median of the runs per transport (and every run's figures)::
 
     python benchmarks/bench_bus.py [--runs 5] [--count 3000] [--transports virtual,hilbus,hilmesh]
+        [--baseline DIR]
+
+``ipc_floor_rtt_p50_us`` is the bare-pipe floor of the same run (a Unix datagram to an echo
+process and back, :func:`hil.bench.floor.ipc_rtt_floor`). ``--baseline DIR`` (a checkout of
+another commit) runs each transport with that tree too, one run of it right before each run of
+this tree (its own ``benchmarks/bench_bus.py`` in a child process with ``PYTHONPATH=DIR``), and
+reports both trees' medians (``baseline``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import secrets
 import statistics
+import subprocess
 import sys
+from pathlib import Path
 from typing import Any
 
 from hil.bench.busbench import run_bus
@@ -52,6 +62,17 @@ def _one(kind: str, count: int, step_s: float) -> dict[str, Any]:
     }
 
 
+def _baseline_run(tree: Path, kind: str, count: int, step_s: float) -> dict[str, Any]:
+    """One run of ``kind`` with the baseline tree's own bench (a child process)."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run(
+        [sys.executable, str(tree / "benchmarks" / "bench_bus.py"), "--runs", "1",
+         "--count", str(count), "--step-seconds", str(step_s), "--transports", kind],
+        cwd=tree, env=env, capture_output=True, text=True, check=True, timeout=600)
+    run: dict[str, Any] = json.loads(out.stdout)["transports"][kind]["runs"][0]
+    return run
+
+
 def _median(runs: list[dict[str, Any]], key: str) -> float | None:
     values = [r[key] for r in runs if r.get(key) is not None]
     return statistics.median(values) if values else None
@@ -64,18 +85,32 @@ def main() -> int:
     p.add_argument("--count", type=int, default=3000, help="round trips per run")
     p.add_argument("--step-seconds", type=float, default=0.5)
     p.add_argument("--transports", default="virtual,remote,hilbus,hilmesh")
+    p.add_argument("--baseline", type=Path, help="also run each transport with this tree")
     args = p.parse_args()
-    out: dict[str, Any] = {"runs": args.runs, "count": args.count, "transports": {}}
+    if args.baseline is not None and not (args.baseline / "benchmarks" / "bench_bus.py").is_file():
+        p.error(f"--baseline {args.baseline}: no benchmarks/bench_bus.py there")
+    out: dict[str, Any] = {"runs": args.runs, "count": args.count,
+                           "load_avg_before": os.getloadavg(), "transports": {}}
+    if args.baseline is not None:
+        out["baseline_tree"] = str(args.baseline.resolve())
+        out["baseline"] = {}
     for kind in [k.strip() for k in args.transports.split(",") if k.strip()]:
-        runs = []
+        runs, base = [], []
         for i in range(args.runs):
             print(f"bench_bus: {kind} run {i + 1}/{args.runs}", file=sys.stderr)
+            if args.baseline is not None:
+                base.append(_baseline_run(args.baseline.resolve(), kind, args.count,
+                                          args.step_seconds))
             runs.append(_one(kind, args.count, args.step_seconds))
         keys = runs[0].keys()
         out["transports"][kind] = {
             "median": {k: _median(runs, k) for k in keys},
             "runs": runs,
         }
+        if base:
+            out["baseline"][kind] = {"median": {k: _median(base, k) for k in keys},
+                                     "runs": base}
+    out["load_avg_after"] = os.getloadavg()
     print(json.dumps(out, indent=2))
     return 0
 

@@ -27,7 +27,12 @@ frame record (at most 88 bytes, well under ``PIPE_BUF``, so the kernel writes it
 all) to the FIFO of every member whose filters accept it — its own too, with
 ``receive_own_messages``. All writes of one frame happen inside the lock, so **every receiver
 sees the frames in the same total order**, as bus arbitration gives: lockstep runs are
-deterministic.
+deterministic. A record wakes its receiver while the sender still holds the lock; in a pinned
+lockstep run (plant and node on one CPU) about 40 % of the sends then find the lock taken by
+the peer that was just woken (measured 2026-12-17). Waking receivers only after the lock is
+released (a second "bell" FIFO per member, rung after unlocking) removed that wait but cost a
+write per member and frame more, and the motor run got slower (timeline 0.66 s against 0.54 s,
+medians of 12, 2-vCPU AMD EPYC, shared): kept as it is.
 
 **No silent loss**: the writes never block (a slow receiver does not stall the bus, as a CAN
 controller with a full RX FIFO does not). A frame that does not fit in a member's FIFO is
@@ -69,8 +74,8 @@ from typing import Any
 import can
 
 from hil.bus.channel import init_channel_bus
-from hil.bus.loopback import LocalChannel
 from hil.bus.meshreg import (
+    FIFO_BYTES,
     HEADER,
     HEADER_SIZE,
     MAGIC,
@@ -79,7 +84,10 @@ from hil.bus.meshreg import (
     SLOT,
     SLOT_SIZE,
     VERSION,
+    MeshChannel,
     fifo_alive,
+    fifo_name,
+    grow_fifo,
     open_channel_lock,
     pid_alive,
     sweep_dead_channels,
@@ -93,12 +101,10 @@ from hil.bus.wire import (
     payload_of,
 )
 
-__all__ = ["MAX_MEMBERS", "MeshBus", "MeshChannel"]
+__all__ = ["FIFO_BYTES", "MAX_MEMBERS", "MeshBus", "MeshChannel"]
 
 #: Filters a member can publish to senders (more: senders send everything, the bus filters).
 MAX_FILTERS = 16
-#: Requested FIFO size, bytes (the kernel's ``pipe-max-size`` caps it; 1 MiB by default).
-FIFO_BYTES = 1 << 20
 
 # the registry's layout: :mod:`hil.bus.meshreg`
 _MAGIC, _VERSION, _HEADER, _HEADER_SIZE = MAGIC, VERSION, HEADER, HEADER_SIZE
@@ -230,7 +236,7 @@ class MeshBus(can.BusABC):
             self._rfd = os.open(self._fifo, os.O_RDONLY | os.O_NONBLOCK)
             # our own writer: the FIFO never reads as closed, and it carries our own echo
             self._wfd = os.open(self._fifo, os.O_WRONLY | os.O_NONBLOCK)
-            _grow_fifo(self._wfd)
+            grow_fifo(self._wfd)
             mm = self._mm
             base = _HEADER_SIZE + slot * _SLOT_SIZE
             mm[base:base + _SLOT_SIZE] = bytes(_SLOT_SIZE)
@@ -550,66 +556,6 @@ class MeshBus(can.BusABC):
         super().shutdown()
 
 
-def _grow_fifo(fd: int) -> None:
-    """Grow a FIFO towards :data:`FIFO_BYTES` (as far as ``pipe-max-size`` allows)."""
-    size = FIFO_BYTES
-    while size >= 1 << 16:
-        try:
-            fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
-            return
-        except OSError:
-            size //= 2
-
-
 def _alive(directory: Path, slot: int, token: int) -> bool:
     """True when member ``slot``/``token`` still reads its FIFO."""
-    return fifo_alive(directory / f"m-{slot:02d}-{token:016x}.fifo")
-
-
-class MeshChannel(LocalChannel):
-    """A fresh hilmesh channel for one run: its name, connection string and clean-up.
-
-    No process is started (members create the channel); :meth:`close` removes the channel's
-    files once every member has left. A context manager. ``conn`` carries ``runtime_dir`` when
-    one is given, so another process can join with it alone.
-
-    :param channel: channel name; default a fresh ``hil-<random>``.
-    :param runtime_dir: base directory (see :func:`channel_dir`).
-    """
-
-    interface = "hilmesh"
-
-    def __init__(self, channel: str | None = None, *,
-                 runtime_dir: str | os.PathLike[str] | None = None) -> None:
-        super().__init__(channel, runtime_dir=runtime_dir)
-        if self.runtime_dir is not None:
-            self.conn += f"?runtime_dir={self.runtime_dir}"
-
-    def members(self) -> list[tuple[int, int]]:
-        """``(slot, pid)`` of every registered member (members that died stay listed until a
-        sender notices; see the module doc)."""
-        try:
-            raw = (self.dir / "registry").read_bytes()
-        except FileNotFoundError:
-            return []
-        out = []
-        for slot in range(MAX_MEMBERS):
-            base = _HEADER_SIZE + slot * _SLOT_SIZE
-            if len(raw) >= base + _SLOT.size:
-                state, _, pid, _, _ = _SLOT.unpack_from(raw, base)
-                if state:
-                    out.append((slot, pid))
-        return out
-
-    def close(self) -> None:
-        """Remove the channel's files when no live member is left. Idempotent."""
-        d = self.dir
-        if not d.is_dir():
-            return
-        if any(p.name.endswith(".fifo") and fifo_alive(p) for p in d.iterdir()):
-            return
-        for p in d.iterdir():
-            with contextlib.suppress(OSError):
-                p.unlink()
-        with contextlib.suppress(OSError):
-            d.rmdir()
+    return fifo_alive(directory / fifo_name(slot, token))

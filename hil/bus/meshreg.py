@@ -3,6 +3,8 @@
 Shared by :mod:`hil.bus.mesh` (the bus) and its clean-up. A channel directory holds ``lock``
 (one ``flock``), ``registry`` (a header and :data:`MAX_MEMBERS` slots, each with the member's
 PID and token) and one ``m-<slot>-<token>.fifo`` per member (see :mod:`hil.bus.mesh`).
+:class:`MeshChannel` names a channel for one run and removes its files once every member has
+left.
 
 **Sweep** (:func:`sweep_dead_channels`, run by every bus as it joins a channel): a channel whose
 members all died (SIGKILL, a crash: nobody called ``shutdown`` or :meth:`MeshChannel.close`)
@@ -25,8 +27,10 @@ import struct
 import time
 from pathlib import Path
 
-__all__ = ["MAX_MEMBERS", "fifo_alive", "open_channel_lock", "pid_alive",
-           "sweep_dead_channels"]
+from hil.bus.loopback import LocalChannel
+
+__all__ = ["FIFO_BYTES", "MAX_MEMBERS", "MeshChannel", "fifo_alive", "fifo_name",
+           "grow_fifo", "open_channel_lock", "pid_alive", "sweep_dead_channels"]
 
 #: Members per channel.
 MAX_MEMBERS = 64
@@ -47,6 +51,21 @@ ORPHAN_AGE_S = 60.0
 def fifo_name(slot: int, token: int) -> str:
     """The file name of member ``slot``/``token``'s FIFO."""
     return f"m-{slot:02d}-{token:016x}.fifo"
+
+
+#: Requested FIFO size, bytes (the kernel's ``pipe-max-size`` caps it; 1 MiB by default).
+FIFO_BYTES = 1 << 20
+
+
+def grow_fifo(fd: int) -> None:
+    """Grow a FIFO towards :data:`FIFO_BYTES` (as far as ``pipe-max-size`` allows)."""
+    size = FIFO_BYTES
+    while size >= 1 << 16:
+        try:
+            fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+            return
+        except OSError:
+            size //= 2
 
 
 def pid_alive(pid: int) -> bool:
@@ -170,3 +189,52 @@ def sweep_dead_channels(base: Path, keep: str = "") -> int:
         with contextlib.suppress(OSError):
             n += _sweep_one(d)
     return n
+
+
+class MeshChannel(LocalChannel):
+    """A fresh hilmesh channel for one run: its name, connection string and clean-up.
+
+    No process is started (members create the channel); :meth:`close` removes the channel's
+    files once every member has left. A context manager. ``conn`` carries ``runtime_dir`` when
+    one is given, so another process can join with it alone.
+
+    :param channel: channel name; default a fresh ``hil-<random>``.
+    :param runtime_dir: base directory (see :func:`channel_dir`).
+    """
+
+    interface = "hilmesh"
+
+    def __init__(self, channel: str | None = None, *,
+                 runtime_dir: str | os.PathLike[str] | None = None) -> None:
+        super().__init__(channel, runtime_dir=runtime_dir)
+        if self.runtime_dir is not None:
+            self.conn += f"?runtime_dir={self.runtime_dir}"
+
+    def members(self) -> list[tuple[int, int]]:
+        """``(slot, pid)`` of every registered member (members that died stay listed until a
+        sender notices; see :mod:`hil.bus.mesh`)."""
+        try:
+            raw = (self.dir / "registry").read_bytes()
+        except FileNotFoundError:
+            return []
+        out = []
+        for slot in range(MAX_MEMBERS):
+            base = HEADER_SIZE + slot * SLOT_SIZE
+            if len(raw) >= base + SLOT.size:
+                state, _, pid, _, _ = SLOT.unpack_from(raw, base)
+                if state:
+                    out.append((slot, pid))
+        return out
+
+    def close(self) -> None:
+        """Remove the channel's files when no live member is left. Idempotent."""
+        d = self.dir
+        if not d.is_dir():
+            return
+        if any(p.name.endswith(".fifo") and fifo_alive(p) for p in d.iterdir()):
+            return
+        for p in d.iterdir():
+            with contextlib.suppress(OSError):
+                p.unlink()
+        with contextlib.suppress(OSError):
+            d.rmdir()
