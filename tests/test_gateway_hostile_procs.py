@@ -166,9 +166,11 @@ def test_a_misbehaving_node_does_not_kill_the_gateway() -> None:
                 if m is not None:
                     names.add(m.param_id)
             assert "N9_GOOD" in names and not {"N9_BADQ", "N9_BADT"} & names
-            # ARM: node 1 accepts, node 9 answers result 200 (dropped): FAILED, and node 1 is
-            # disarmed again
-            ack = rig.command(C.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, timeout_s=5.0)
+            # ARM: node 1 accepts, node 9 answers result 200 (dropped): FAILED once the
+            # gateway's wait for node 9 ends (5 s in lockstep: gateway.daemon), and node 1 is
+            # disarmed again. The test waits longer than that wait (it waited exactly 5 s, and
+            # the answer came after 5.005-5.06 s)
+            ack = rig.command(C.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, timeout_s=15.0)
             assert ack is not None and ack.result == C.MAV_RESULT_FAILED
             assert fake.acks_sent >= 1
             assert rig.alive() and not rig.armed()

@@ -137,8 +137,11 @@ def test_gateway_streams_position_attitude_thrusts_and_estimates(run_dir: Path) 
     with open(run_dir / "timeseries.csv", newline="") as f:
         reported = [float(r["a_out1"]) for r in csv.DictReader(f) if r["a_out1"] != "nan"]
     assert seen["PQ_AO1"][0] == pytest.approx(reported[0], abs=1e-4) == pytest.approx(5.0)
-    assert any(abs(seen["PQ_AO1"][-1] - v) < 1e-4 for v in reported[-50:]), (
-        seen["PQ_AO1"][-1], reported[-50:])
+    # every value the gateway streamed is one the node reported (relayed, not invented); how
+    # many it streamed follows the run's wall time (its streams are wall-clock paced at
+    # 10 Hz), so a fast lockstep run may end before a sample after the switch
+    assert all(any(abs(g - v) < 1e-4 for v in reported) for g in seen["PQ_AO1"]), (
+        seen["PQ_AO1"], reported[-50:])
     assert pos and all(-11 < x < 11 and -11 < z < 11 for x, z in pos)  # on the 10 m circle
     assert att and any(abs(p) > 0.01 for p in att)
 

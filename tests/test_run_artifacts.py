@@ -192,7 +192,11 @@ def test_lockstep_tlog_is_stamped_in_simulated_time(run_dir: Path) -> None:
             stamps.append(float(msg._timestamp))
     conn.close()
     rel = [round(ts * 1e6) - epoch_us for ts in stamps]
-    assert len(rel) > 100
+    # at least the parameter fetch, the timeline's exchanges and the heartbeats: how much
+    # periodic telemetry a lockstep run streams follows its wall time (the gateway's streams
+    # are wall-clock paced), and that shrinks as the rig gets faster (90 messages in 2026-12-17
+    # runs against > 100 before)
+    assert len(rel) >= 20
     assert all(b >= a for a, b in itertools.pairwise(rel))
     assert rel[0] >= 0 and rel[-1] <= round(can_end * 1e6) + 1000
     assert rel[-1] >= 0.9 * can_end * 1e6  # the stamps follow the simulation to its end

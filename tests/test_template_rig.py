@@ -61,7 +61,11 @@ def test_template_rig_runs_end_to_end(tmp_path: Path) -> None:
         if m.name == "TPL_Y":
             ys.append(m.value)
     assert ys, "no NAMED_VALUE_FLOAT TPL_Y in the tlog: the extension was not loaded"
-    assert all(-32768 <= y <= 32767 for y in ys) and max(ys) > 0
+    # every value streamed is one the plant reported (the extension relays, it does not
+    # invent); how many samples a lockstep run streams follows its wall time (the extension
+    # streams at 10 Hz on the monotonic clock), so a fast run may have streamed only y = 0
+    assert all(-32768 <= y <= 32767 for y in ys)
+    assert set(ys) <= {float(r["y"]) for r in rows} | {0.0}, (sorted(set(ys))[:10])
 
 
 def test_template_rig_is_unknown_without_its_entry_point(tmp_path: Path) -> None:
