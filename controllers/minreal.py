@@ -23,6 +23,7 @@ balanced matrices that differ in the last bits too, not a different sign or rota
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import control as ct
 import numpy as np
@@ -31,7 +32,7 @@ import scipy.linalg as sla
 
 from hil.errors import ConfigError
 
-__all__ = ["balanced_ss", "minreal_ss", "modal_ss"]
+__all__ = ["balanced_ss", "minreal_ss", "modal_ss", "single_linkage"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -151,21 +152,8 @@ def _cluster_basis(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
             for _ in range(k):
                 cands.append(v)
                 v = mat @ v
-    cands += [np.eye(k)[:, i] for i in range(k)]
-    basis: list[FloatArray] = []
-    for v in cands:
-        scale = float(np.linalg.norm(v))
-        if scale == 0.0:
-            continue
-        r = v / scale
-        for q in basis:
-            r = r - (q @ r) * q
-        norm = float(np.linalg.norm(r))
-        if norm > 1e-3:
-            basis.append(r / norm)
-        if len(basis) == k:
-            break
-    return np.column_stack(basis)
+    cands += [np.eye(k)[:, i] for i in range(k)]  # the unit vectors complete any basis
+    return _gram_schmidt(cands, k, "balanced_ss: a cluster", keep=1e-3, passes=1)
 
 
 def balanced_ss(sys: ct.StateSpace, *, cluster_rtol: float = 1e-3,
@@ -248,7 +236,13 @@ def balanced_ss(sys: ct.StateSpace, *, cluster_rtol: float = 1e-3,
 
 def _mode_clusters(ev: npt.NDArray[np.complex128], rtol: float) -> list[list[int]]:
     """Eigenvalue indices grouped by single linkage (|λᵢ − λⱼ| ≤ rtol·max(1, |λᵢ|, |λⱼ|))."""
-    n = ev.size
+    return single_linkage(ev.size, lambda i, j: bool(
+        abs(ev[i] - ev[j]) <= rtol * max(1.0, abs(ev[i]), abs(ev[j]))))
+
+
+def single_linkage(n: int, close: Callable[[int, int], bool]) -> list[list[int]]:
+    """Indices ``0..n-1`` grouped by single linkage of ``close(i, j)`` (asked for i < j): each
+    group ascending, the groups in the order of their first index."""
     label = list(range(n))
 
     def find(i: int) -> int:
@@ -259,7 +253,7 @@ def _mode_clusters(ev: npt.NDArray[np.complex128], rtol: float) -> list[list[int
 
     for i in range(n):
         for j in range(i + 1, n):
-            if abs(ev[i] - ev[j]) <= rtol * max(1.0, abs(ev[i]), abs(ev[j])):
+            if close(i, j):
                 label[find(i)] = find(j)
     groups: dict[int, list[int]] = {}
     for i in range(n):
@@ -267,24 +261,29 @@ def _mode_clusters(ev: npt.NDArray[np.complex128], rtol: float) -> list[list[int
     return list(groups.values())
 
 
-def _gram_schmidt(cands: list[FloatArray], k: int, what: str) -> FloatArray:
+def _gram_schmidt(cands: list[FloatArray], k: int, what: str, *, keep: float = 1e-6,
+                  passes: int = 2) -> FloatArray:
     """Orthonormal basis (k columns) by Gram–Schmidt over ``cands`` in order, a candidate
-    taken when its residual is above 1e-6 of its norm (positive projections: signs fixed)."""
+    taken when its residual is above ``keep`` of its norm (positive projections: signs fixed);
+    ``passes`` orthogonalizations per candidate (twice is enough: Kahan–Parlett).
+
+    :raises ConfigError: the candidates span fewer than ``k`` dimensions (``what`` says whose).
+    """
     basis: list[FloatArray] = []
     for v in cands:
         scale = float(np.linalg.norm(v))
         if scale == 0.0:
             continue
         r = v / scale
-        for _ in range(2):  # twice is enough (Kahan–Parlett)
+        for _ in range(passes):
             for q in basis:
                 r = r - (q @ r) * q
         norm = float(np.linalg.norm(r))
-        if norm > 1e-6:
+        if norm > keep:
             basis.append(r / norm)
         if len(basis) == k:
             return np.column_stack(basis)
-    raise ConfigError(f"modal_ss: {what}: its B columns do not fix a basis")
+    raise ConfigError(f"{what}: its B columns do not fix a basis")
 
 
 def _significant(rows: FloatArray, rtol: float = 1e-6) -> list[FloatArray]:
@@ -416,7 +415,7 @@ def modal_ss(sys: ct.StateSpace, *, cluster_rtol: float = 1e-2, repeat_rtol: flo
                 bk, ck = [blk @ v for v in bk], [blk.T @ v for v in ck]
                 cands += bk + ck
             where = [complex(round(x.real, 6), round(x.imag, 6)) for x in eig]
-            vv = _gram_schmidt(cands, k, f"cluster {where}")
+            vv = _gram_schmidt(cands, k, f"modal_ss: cluster {where}")
             vi = vv.T
             p[i:j, i:j], pinv[i:j, i:j] = vv, vi
             if kind == "repeated":

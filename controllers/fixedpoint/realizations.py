@@ -40,6 +40,7 @@ import numpy.typing as npt
 import scipy.linalg
 import scipy.signal
 
+from controllers.minreal import single_linkage
 from hil.errors import ParameterError
 
 from .program import (
@@ -456,22 +457,9 @@ def merge_root_clusters(roots: npt.NDArray[np.complex128]) -> npt.NDArray[np.com
     closed under conjugation, so the result keeps conjugate symmetry.
     """
     r = np.asarray(roots, dtype=complex).ravel()
-    n = r.size
-    label = list(range(n))
-
-    def find(i: int) -> int:
-        while label[i] != i:
-            label[i] = label[label[i]]
-            i = label[i]
-        return i
-
-    for i in range(n):
-        for j in range(i + 1, n):
-            if abs(r[i] - r[j]) < 5e-2 * max(1.0, abs(r[i]), abs(r[j])):
-                label[find(i)] = find(j)
     out = r.copy()
-    for head in {find(i) for i in range(n)}:
-        members = [i for i in range(n) if find(i) == head]
+    for members in single_linkage(r.size, lambda i, j: bool(
+            abs(r[i] - r[j]) < 5e-2 * max(1.0, abs(r[i]), abs(r[j])))):
         m = len(members)
         if m < 2:
             continue
