@@ -33,9 +33,11 @@ log = logging.getLogger(__name__)
 #: 1 kHz rig sends ~20 frames per ms; taking them one wake-up each cost the gateway about
 #: as much CPU as the whole plant.
 BATCH_PAUSE_S = 0.0005
-#: Lockstep: when a MAVLink packet waits behind a full CAN batch, drain up to this many more
-#: batches first, so the simulated clock the tlog stamps it with has caught up with the bus
-#: (a ground station acts while the plant is paused, so the backlog is finite).
+#: Lockstep: before the packets of a MAVLink datagram are logged and handled, the frames
+#: already on the bus are taken, up to this many batches of 256, so the simulated clock the
+#: tlog stamps them with has caught up with the bus (a ground station acts while the plant is
+#: paused, so the backlog is finite; the frames the packet follows are in the gateway's FIFO
+#: before the ground station read the plant's pause and sent it).
 CATCH_UP_BATCHES = 400
 
 
@@ -100,6 +102,19 @@ class Gateway:
             raise
         self._stop = False
         self.lockstep = lockstep
+        if lockstep:
+            self.mav.router.on_read = self._catch_up
+
+    def _catch_up(self) -> int:
+        """Lockstep: take the CAN frames already waiting (at most :data:`CATCH_UP_BATCHES`
+        batches); the router calls it as each MAVLink datagram is read."""
+        got = 0
+        for _ in range(CATCH_UP_BATCHES):
+            n = self.can.drain(256)
+            got += n
+            if n < 256:
+                break
+        return got
 
     def stop(self, *_: object) -> None:
         """End the loop."""
@@ -109,9 +124,9 @@ class Gateway:
         """Serve until :meth:`stop`.
 
         Each pass drains the CAN side (bounded, so MAVLink is never starved), then MAVLink
-        (bounded per link). In lockstep a MAVLink packet waiting behind a full CAN batch first
-        lets the CAN side catch up (:data:`CATCH_UP_BATCHES`): the tlog stamps it with the
-        simulated time, which is only as recent as the frames drained. When both were idle it
+        (bounded per link). In lockstep each MAVLink datagram read first lets the CAN side
+        catch up (:meth:`_catch_up`): the tlog stamps its packets with the simulated time,
+        which is only as recent as the frames drained. When both were idle it
         waits for either with ``select`` on the bus's and the links' descriptors (a bus
         without one, python-can virtual or remote, got one from
         :func:`hil.bus.wakeable.with_descriptor`). Only a bus whose descriptor still fails is
@@ -127,12 +142,6 @@ class Gateway:
         batch = self.lockstep
         while not self._stop:
             got = self.can.drain(256)
-            if batch and got == 256 and self._mavlink_waiting():
-                for _ in range(CATCH_UP_BATCHES):
-                    n = self.can.drain(256)
-                    got += n
-                    if n < 256:
-                        break
             handled = self.mav.poll()
             if got and batch and not handled and not self._waiting_for_can():
                 # lockstep: let CAN frames gather (one wake-up per batch, not per frame);
@@ -150,13 +159,6 @@ class Gateway:
                 select.select(fds, [], [], 0.002)
             except (OSError, ValueError):  # a link closed under us: next pass reopens
                 time.sleep(0.001)
-
-    def _mavlink_waiting(self) -> bool:
-        try:
-            ready, _, _ = select.select(self.mav.router.fds(), [], [], 0)
-        except (OSError, ValueError):
-            return False
-        return bool(ready)
 
     def _waiting_for_can(self) -> bool:
         return any(ext.waiting_for_can() for ext in self.mav.extensions)

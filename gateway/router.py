@@ -178,6 +178,10 @@ class Router:
     :param system: the gateway's system ID.
     :param component: the gateway's component ID.
     :param tlog: log every packet received and sent here.
+
+    :attr:`on_read`, when set, is called after each datagram (or stream chunk) is read and
+    before its packets are logged and handled: the lockstep gateway takes the CAN frames that
+    came before it there, so the tlog's simulated-time stamp has caught up with the bus.
     """
 
     max_per_poll = 256
@@ -189,6 +193,7 @@ class Router:
         self.component = component
         self.links: list[Link] = []
         self.tlog = tlog
+        self.on_read: Callable[[], object] | None = None
         self.routes: dict[tuple[int, int], set[int]] = {}
         self.sent = 0  # our own messages sent (each to one or more links)
         self._sign_streams: dict[bytes, dict[tuple[int, int, int], int]] = {}
@@ -298,11 +303,14 @@ class Router:
         server = link.server
         if server is not None:
             server.expire(now)
+        on_read = self.on_read
         n = 0
         while n < limit:
             data = link.read()
             if not data:
                 return
+            if on_read is not None:
+                on_read()
             confirmed = server is None
             st.bytes_rx += len(data)
             for kind, raw, sysid, compid, seq, msg_id, crc, signed, tsys, tcomp in \

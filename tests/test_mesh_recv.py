@@ -7,7 +7,10 @@ membership changes; a received frame carries every attribute of the frame sent.
 
 from __future__ import annotations
 
+import fcntl
+import os
 import select
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,7 +18,9 @@ from pathlib import Path
 import can
 import pytest
 
+from hil.bus.channel import channel_dir
 from hil.bus.mesh import MeshBus, MeshChannel
+from hil.bus.meshreg import open_channel_lock
 
 
 @pytest.fixture
@@ -156,3 +161,33 @@ def test_received_frames_carry_every_attribute(channel: MeshChannel) -> None:
     finally:
         tx.shutdown()
         rx.shutdown()
+
+
+def test_settle_waits_for_a_send_in_progress(channel: MeshChannel) -> None:
+    """A member that received a frame can wait until its sender has written it to every
+    member (the channel lock a send holds): another process mid-send keeps settle() waiting."""
+    a, b = join(channel), join(channel)
+    try:
+        a.send(std(0x10, 1))
+        assert b.recv(1.0) is not None
+        b.settle()  # nobody sending: returns at once
+        sender = open_channel_lock(channel_dir(channel.channel, channel.runtime_dir,
+                                               kind="hilmesh"))  # a send, held
+        done = threading.Event()
+
+        def settle() -> None:
+            b.settle()
+            done.set()
+
+        t = threading.Thread(target=settle, daemon=True)
+        t.start()
+        assert not done.wait(0.3)
+        fcntl.flock(sender, fcntl.LOCK_UN)
+        os.close(sender)
+        assert done.wait(5.0)
+        b.shutdown()
+        with pytest.raises(can.CanOperationError):
+            b.settle()
+    finally:
+        a.shutdown()
+        b.shutdown()

@@ -10,6 +10,7 @@ import socket
 import struct
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -23,6 +24,7 @@ from gateway import fastpath as fp
 from gateway.router import Link, Router
 from gateway.signing import SigningConfig, key_from_passphrase, signing_timestamp_now
 from gateway.testing import encoder, free_udp_port, pack
+from gateway.tlog import TlogWriter
 
 KEY = key_from_passphrase("hilgate fast path")
 GW = (1, 1)  # the router's own system and component
@@ -442,3 +444,33 @@ def test_tlog_gets_every_good_packet(tmp_path: Any) -> None:
         assert data[8:] == good and len(data) == 8 + len(good)
     finally:
         n.close()
+
+
+def test_on_read_runs_before_each_datagram_is_logged(tmp_path: Path) -> None:
+    """The lockstep gateway's hook: called as each datagram is read, before its packets are
+    stamped into the tlog, so a clock it advances (the CAN frames taken) stamps them."""
+    clock = [1_000_000]
+    tlog = TlogWriter(tmp_path / "t.tlog", clock=lambda: clock[0])
+    n = Net(n_out=0)
+    n.router.tlog = tlog
+    calls: list[int] = []
+
+    def on_read() -> None:
+        calls.append(tlog.packets)
+        clock[0] += 1000
+
+    n.router.on_read = on_read
+    try:
+        enc = encoder()
+        hb = enc.heartbeat_encode(6, 8, 0, 0, 4)
+        n.send(pack(enc, hb))
+        n.pump(lambda: len(n.got) == 1)
+        n.send(pack(enc, hb) + pack(enc, hb))  # one datagram, two packets
+        n.pump(lambda: len(n.got) == 3)
+    finally:
+        n.close()
+        tlog.close()
+    assert calls == [0, 1]  # once per datagram, before its packets were logged
+    data = (tmp_path / "t.tlog").read_bytes()
+    stamps = [struct.unpack_from(">Q", data, off)[0] for off in (0, 8 + len(pack(enc, hb)))]
+    assert stamps == [1_001_000, 1_002_000]

@@ -449,6 +449,19 @@ class MeshBus(can.BusABC):
         self._takes[key] = ok
         return ok
 
+    def settle(self) -> None:
+        """Wait until no member is in the middle of a send (the channel lock): every frame
+        this bus has received has then reached all the members it was sent to. A sender
+        writes to its members one after the other; the orchestrator calls this before it acts
+        on the plant's pause, so the gateway has the frames before its MAVLink packet.
+
+        :raises can.CanOperationError: the bus is shut down.
+        """
+        if self._closed:
+            raise can.CanOperationError("hilmesh bus is shut down")
+        fcntl.flock(self._lock_fd, fcntl.LOCK_SH)
+        fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The next frame this bus's filters accept, waiting up to ``timeout`` s (None: for
         ever; 0: only what is already there); None when none came in time.

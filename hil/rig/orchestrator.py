@@ -26,7 +26,7 @@ import can
 
 from hil.bus.connection import open_bus
 from hil.bus.loopback import HubProcess
-from hil.bus.mesh import MeshChannel
+from hil.bus.mesh import MeshBus, MeshChannel
 from hil.bus.relay import RelayProcess, free_port
 from hil.cliargs import RunDir
 from hil.errors import ConfigError, HilError, PeerTimeoutError, ProcessError
@@ -268,6 +268,8 @@ class Rig:
                 f = self.codec.decode(msg)
                 if (isinstance(f, Frame) and f.name == "SIM_STATUS" and f["step"] >= step
                         and f["state"] != SimState.RUNNING):
+                    if isinstance(self.ctl, MeshBus):
+                        self.ctl.settle()  # the pause has reached every member, the gateway
                     return
             now = time.monotonic()
             if msg is None or now - last_check > 0.5:
