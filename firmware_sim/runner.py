@@ -41,7 +41,7 @@ import can
 from firmware_sim.eeprom import ParamStore
 from firmware_sim.lateness import LatenessHistogram
 from firmware_sim.node import Fault, McuNode, NodeState
-from hil.bus.connection import open_bus
+from hil.bus.connection import batch_sender, open_bus
 from hil.errors import ConfigError
 from hil.lifeline import ParentWatch
 from hil.protocol.codec import BadFrame
@@ -176,6 +176,7 @@ class NodeRunner:
     ) -> None:
         self.node = node
         self.bus = bus
+        self._send_many = batch_sender(bus)
         self.lockstep = lockstep
         self.plant_timeout_s = plant_timeout_s
         self.record_lateness = record_lateness
@@ -239,6 +240,13 @@ class NodeRunner:
         """Send the node's queued frames."""
         tx = self.node.tx + self.node.tx_last
         self.node.tx, self.node.tx_last = [], []
+        if len(tx) > 1 and self._send_many is not None:
+            try:
+                self._send_many(tx)
+            except can.CanError as exc:
+                log.warning("node %d: send of %d frames failed: %s", self.node.node_id,
+                            len(tx), exc)
+            return
         for msg in tx:
             try:
                 self.bus.send(msg)

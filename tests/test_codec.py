@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_sim.node import AckResult, NodeCommand
 from hil.errors import ProtocolError
 from hil.protocol.codec import BadFrame, BadReason, Codec, Frame, load_database
 
@@ -92,3 +93,23 @@ def test_frame_format_must_match_the_dbc(msg: object) -> None:
         f = CODEC.decode(bad)
         assert isinstance(f, BadFrame) and f.reason == BadReason.FRAME_FORMAT, (fd, brs)
     assert isinstance(CODEC.decode(good), Frame)
+
+
+def test_enum_and_bool_values_take_the_bit_plan_and_decode_as_plain_ints() -> None:
+    """Firmware and gateway pass IntEnums (AckResult, NodeCommand) and bools: they encode as
+    their integers without cantools (whose first use loads it: ~50 ms in a node's first
+    CMD_ACK, measured 2026-12-17), and the frame read back holds plain ints."""
+    codec = Codec()
+    ack = codec.encode("CMD_ACK", 3, command=NodeCommand.ARM, seq=7, result=AckResult.DENIED)
+    cmd = codec.encode("NODE_CMD", 3, command=NodeCommand.DISARM, seq=True, arg=0)
+    assert codec._db is None  # the bit plan did it all
+    assert bytes(ack.data) == bytes(codec.encode("CMD_ACK", 3, command=int(NodeCommand.ARM),
+                                                 seq=7, result=int(AckResult.DENIED)).data)
+    for msg in (ack, cmd):
+        f = codec.decode(msg)
+        assert isinstance(f, Frame)
+        assert all(type(v) is int for v in f.signals.values()), f.signals
+    seq = codec.decode(cmd)
+    assert isinstance(seq, Frame) and seq["seq"] == 1
+    with pytest.raises(ProtocolError):  # out of range: still cantools' exact refusal
+        codec.encode("CMD_ACK", 3, command=NodeCommand.ARM, seq=7, result=1000)

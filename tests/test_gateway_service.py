@@ -66,6 +66,22 @@ def test_sixteen_character_name_has_no_nul_and_round_trips(rig: GatewayRig) -> N
     assert rig.runner.node.params.get("ABCDEFGHIJKLM") == 12345
 
 
+def test_set_param_takes_the_whole_answer_and_returns_the_held_value(rig: GatewayRig) -> None:
+    """A value the Q format cannot hold: the gateway echoes the request, then sends the held
+    value; set_param returns the held one and leaves none of its answer unread (a read-back
+    right after would take a late held-value message as its own answer)."""
+    gcs = gcs_of(rig)
+    held = round(0.15 * 1024) / 1024  # N1_KI is Q10
+    for _ in range(3):
+        assert gcs.set_param("N1_KI", 0.15) == pytest.approx(held, abs=1e-7)
+        late = []
+        while (m := gcs.conn.recv_match(blocking=False)) is not None:
+            late.append(m)
+        assert not [m for m in late if m.get_type() == "PARAM_VALUE"], late
+        assert gcs.read_param("N1_KI") == pytest.approx(held, abs=1e-7)
+    assert gcs.sync(2.0)
+
+
 def test_index_count_and_types_are_consistent(rig: GatewayRig) -> None:
     gcs = gcs_of(rig)
     gcs.conn.mav.param_request_list_send(1, 1)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import socket
 import urllib.parse
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,7 +29,7 @@ import can
 
 from hil.errors import BusError, ConfigError
 
-__all__ = ["BusSpec", "open_bus", "parse_connection"]
+__all__ = ["BusSpec", "batch_sender", "open_bus", "parse_connection"]
 
 _SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
@@ -141,3 +141,11 @@ def _set_rcvbuf(bus: can.BusABC, size: int, spec: BusSpec) -> None:
         sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, size)  # root: past rmem_max
     except PermissionError:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+
+
+def batch_sender(bus: can.BusABC) -> Callable[[Sequence[can.Message]], None] | None:
+    """The bus's own way to send a list of frames in order at once, or None where it has
+    none (then send them one by one): hilmesh's ``send_many`` takes the channel lock once
+    and writes once per member for the whole list (:meth:`hil.bus.mesh.MeshBus.send_many`)."""
+    many = getattr(bus, "send_many", None)
+    return many if callable(many) else None

@@ -68,7 +68,7 @@ import select
 import struct
 import threading
 import time
-from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import can
@@ -85,12 +85,13 @@ from hil.bus.meshreg import (
     SLOT_SIZE,
     VERSION,
     MeshChannel,
-    fifo_alive,
-    fifo_name,
+    bump,
+    free_slot,
     grow_fifo,
     open_channel_lock,
-    pid_alive,
+    reap_stale,
     sweep_dead_channels,
+    vacate,
 )
 from hil.bus.wire import (
     F_EXTENDED,
@@ -121,6 +122,9 @@ _REGISTRY_SIZE = REGISTRY_SIZE
 _REC = struct.Struct("<BBBxIQq")
 _REC_SIZE = _REC.size
 _READ_BYTES = 1 << 16
+#: frames per write of :meth:`MeshBus.send_many`: the most records of the largest size (FD,
+#: 64 data bytes) that fit in ``PIPE_BUF`` (4096 bytes on Linux), which a pipe writes whole
+_BATCH = 4096 // (_REC_SIZE + 64)
 #: most arbitration IDs a bus keeps a routing / filter verdict for (then it starts afresh)
 _CACHE_IDS = 4096
 _FOREVER_S = 3600.0  # a receive with no deadline waits in slices of this, s
@@ -249,59 +253,27 @@ class MeshBus(can.BusABC):
         self.swept = sweep_dead_channels(self._dir.parent, keep=self._dir.name)
 
     def _reap_stale(self) -> int:
-        """Remove members whose owner died (its PID is gone, or nobody reads its FIFO) and FIFO
-        files no slot owns (left by a member killed between its FIFO and its slot): a SIGKILLed
-        member cannot clean up after itself. Channel lock held; returns the members removed."""
+        """Remove the members whose owner died (channel lock held; :func:`reap_stale`)."""
         assert self._mm is not None
-        owned: set[str] = set()
-        reaped = 0
-        for slot in range(MAX_MEMBERS):
-            state, _, pid, token, _ = _SLOT.unpack_from(self._mm,
-                                                        _HEADER_SIZE + slot * _SLOT_SIZE)
-            if not state:
-                continue
-            if pid_alive(pid) and _alive(self._dir, slot, token):
-                owned.add(f"m-{slot:02d}-{token:016x}.fifo")
-                continue
-            self._vacate(slot, token)
-            reaped += 1
-        for p in self._dir.glob("m-*.fifo"):
-            if p.name not in owned:
-                with contextlib.suppress(OSError):
-                    p.unlink()
-        return reaped
+        return reap_stale(self._mm, self._dir)
 
     def _free_slot(self) -> int:
         """A free slot (reaping members whose process is gone when the table is full)."""
         assert self._mm is not None
-        for reap in (False, True):
-            for slot in range(MAX_MEMBERS):
-                state, _, _pid, token, _ = _SLOT.unpack_from(self._mm,
-                                                            _HEADER_SIZE + slot * _SLOT_SIZE)
-                if state == 0:
-                    return slot
-                if reap and not _alive(self._dir, slot, token):
-                    self._vacate(slot, token)
-                    return slot
-        raise can.CanInitializationError(
-            f"hilmesh channel {self.channel!r} is full ({MAX_MEMBERS} members)"
-        )
+        slot = free_slot(self._mm, self._dir)
+        if slot is None:
+            raise can.CanInitializationError(
+                f"hilmesh channel {self.channel!r} is full ({MAX_MEMBERS} members)")
+        return slot
 
     def _vacate(self, slot: int, token: int) -> None:
         """Free ``slot`` if ``token`` still owns it (channel lock held)."""
         assert self._mm is not None
-        base = _HEADER_SIZE + slot * _SLOT_SIZE
-        state, _, _, cur, _ = _SLOT.unpack_from(self._mm, base)
-        if state and cur == token:
-            self._mm[base] = 0
-            self._bump()
-        with contextlib.suppress(OSError):
-            os.unlink(self._dir / f"m-{slot:02d}-{token:016x}.fifo")
+        vacate(self._mm, self._dir, slot, token)
 
     def _bump(self) -> None:
         assert self._mm is not None
-        gen = _U64.unpack_from(self._mm, _GEN_OFFSET)[0] + 1
-        _U64.pack_into(self._mm, _GEN_OFFSET, gen)
+        bump(self._mm)
 
     @contextlib.contextmanager
     def _channel_locked(self) -> Any:
@@ -385,16 +357,7 @@ class MeshBus(can.BusABC):
         :raises can.CanOperationError: the bus is shut down, or the frame is invalid (FD frame
             on a non-FD bus, too many data bytes).
         """
-        if self._closed:
-            raise can.CanOperationError("hilmesh bus is shut down")
-        if msg.is_fd and not self._fd:
-            raise can.CanOperationError("CAN FD frame on a bus opened with fd=False")
-        try:
-            data, length = payload_of(msg)
-        except ValueError as exc:
-            raise can.CanOperationError(str(exc)) from exc
-        flags = flags_of(msg)
-        arb = msg.arbitration_id
+        flags, length, arb, data = self._item(msg)
         key = _id_key(arb, flags)
         mm = self._mm
         assert mm is not None
@@ -409,22 +372,82 @@ class MeshBus(can.BusABC):
                 seq = _U64.unpack_from(mm, _SEQ_OFFSET)[0] + 1
                 _U64.pack_into(mm, _SEQ_OFFSET, seq)
                 rec = _REC.pack(flags, length, self._slot, arb, seq, time.monotonic_ns()) + data
-                dead: list[_Peer] = []
-                for peer in route:
-                    try:
-                        os.write(peer.fd, rec)
-                    except BlockingIOError:  # that member's FIFO is full: its loss, counted
-                        off = _HEADER_SIZE + peer.slot * _SLOT_SIZE + _DROPS_OFFSET
-                        _U64.pack_into(mm, off, _U64.unpack_from(mm, off)[0] + 1)
-                    except OSError as exc:
-                        if exc.errno != errno.EPIPE:
-                            raise can.CanOperationError(
-                                f"hilmesh send failed: {exc}", error_code=exc.errno) from exc
-                        dead.append(peer)  # no reader: that process is gone
-                for peer in dead:
-                    self._vacate(peer.slot, peer.token)
+                self._deliver(mm, [(peer, rec, 1) for peer in route])
             finally:
                 fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+
+    def send_many(self, msgs: Sequence[can.Message]) -> None:
+        """Send ``msgs`` in order, as that many :meth:`send` calls would, with one channel lock
+        and one write per member for up to :data:`_BATCH` frames (each its own record and
+        sequence number; no other sender's frame comes between them). A member whose FIFO
+        cannot take a write loses that write's frames, counted in its :attr:`dropped`.
+
+        :raises can.CanOperationError: the bus is shut down, or a frame is invalid (FD frame
+            on a non-FD bus, too many data bytes): then none is sent.
+        """
+        items = [self._item(msg) for msg in msgs]
+        mm = self._mm
+        if not items or mm is None:
+            return
+        with self._tx_lock:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX)
+            try:
+                for start in range(0, len(items), _BATCH):
+                    self._write_batch(mm, items[start:start + _BATCH])
+            finally:
+                fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+
+    def _item(self, msg: can.Message) -> tuple[int, int, int, bytes]:
+        """(flags, data length code, arbitration ID, data) of a frame this bus may send.
+
+        :raises can.CanOperationError: see :meth:`send`.
+        """
+        if self._closed:
+            raise can.CanOperationError("hilmesh bus is shut down")
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError("CAN FD frame on a bus opened with fd=False")
+        try:
+            data, length = payload_of(msg)
+        except ValueError as exc:
+            raise can.CanOperationError(str(exc)) from exc
+        return flags_of(msg), length, msg.arbitration_id, data
+
+    def _write_batch(self, mm: mmap.mmap, items: list[tuple[int, int, int, bytes]]) -> None:
+        """The records of ``items`` (:meth:`_item`), one write per member (channel lock held;
+        at most :data:`_BATCH` records: one ``PIPE_BUF``)."""
+        if _U64.unpack_from(mm, _GEN_OFFSET)[0] != self._gen:
+            self._refresh()
+        seq = _U64.unpack_from(mm, _SEQ_OFFSET)[0]
+        out: dict[int, tuple[_Peer, list[bytes]]] = {}
+        for flags, length, arb, data in items:
+            key = _id_key(arb, flags)
+            route = self._routes.get(key)
+            if route is None:
+                route = self._route(key, arb, flags)
+            seq += 1
+            rec = _REC.pack(flags, length, self._slot, arb, seq, time.monotonic_ns()) + data
+            for peer in route:
+                out.setdefault(peer.slot, (peer, []))[1].append(rec)
+        _U64.pack_into(mm, _SEQ_OFFSET, seq)
+        self._deliver(mm, [(peer, b"".join(recs), len(recs)) for peer, recs in out.values()])
+
+    def _deliver(self, mm: mmap.mmap, writes: list[tuple[_Peer, bytes, int]]) -> None:
+        """Write each ``(member, records, how many)`` (channel lock held): a full FIFO loses
+        them for that member, counted in its slot; a member with no reader is removed."""
+        dead: list[_Peer] = []
+        for peer, buf, n in writes:
+            try:
+                os.write(peer.fd, buf)
+            except BlockingIOError:  # that member's FIFO is full: its loss, counted
+                off = _HEADER_SIZE + peer.slot * _SLOT_SIZE + _DROPS_OFFSET
+                _U64.pack_into(mm, off, _U64.unpack_from(mm, off)[0] + n)
+            except OSError as exc:
+                if exc.errno != errno.EPIPE:
+                    raise can.CanOperationError(
+                        f"hilmesh send failed: {exc}", error_code=exc.errno) from exc
+                dead.append(peer)  # no reader: that process is gone
+        for peer in dead:
+            self._vacate(peer.slot, peer.token)
 
     def _route(self, key: int, arb: int, flags: int) -> tuple[_Peer, ...]:
         """The peers whose published filters take frames of ``key`` (channel lock held)."""
@@ -567,8 +590,3 @@ class MeshBus(can.BusABC):
                 self._vacate(self._slot, self._token)
         self._release()
         super().shutdown()
-
-
-def _alive(directory: Path, slot: int, token: int) -> bool:
-    """True when member ``slot``/``token`` still reads its FIFO."""
-    return fifo_alive(directory / fifo_name(slot, token))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import mmap
 import os
 import stat
 import struct
@@ -29,8 +30,9 @@ from pathlib import Path
 
 from hil.bus.loopback import LocalChannel
 
-__all__ = ["FIFO_BYTES", "MAX_MEMBERS", "MeshChannel", "fifo_alive", "fifo_name",
-           "grow_fifo", "open_channel_lock", "pid_alive", "sweep_dead_channels"]
+__all__ = ["FIFO_BYTES", "MAX_MEMBERS", "MeshChannel", "bump", "fifo_alive", "fifo_name",
+           "free_slot", "grow_fifo", "member_alive", "open_channel_lock", "pid_alive",
+           "reap_stale", "sweep_dead_channels", "vacate"]
 
 #: Members per channel.
 MAX_MEMBERS = 64
@@ -44,6 +46,7 @@ HEADER_SIZE = 64
 SLOT = struct.Struct("<BBxxIQQ")
 SLOT_SIZE = 256
 REGISTRY_SIZE = HEADER_SIZE + MAX_MEMBERS * SLOT_SIZE
+_GEN = struct.Struct("<Q")  # the header's generation, at byte 8
 #: a channel directory without a lock file older than this (s, by its mtime) is swept
 ORPHAN_AGE_S = 60.0
 
@@ -238,3 +241,62 @@ class MeshChannel(LocalChannel):
                 p.unlink()
         with contextlib.suppress(OSError):
             d.rmdir()
+
+
+# --- the member table (every function: channel lock held, ``mm`` the mapped registry) ------
+def bump(mm: mmap.mmap) -> None:
+    """Bump the registry's generation: every member re-reads the table before its next send."""
+    _GEN.pack_into(mm, 8, _GEN.unpack_from(mm, 8)[0] + 1)
+
+
+def member_alive(directory: Path, slot: int, token: int) -> bool:
+    """True when member ``slot``/``token`` still reads its FIFO."""
+    return fifo_alive(directory / fifo_name(slot, token))
+
+
+def vacate(mm: mmap.mmap, directory: Path, slot: int, token: int) -> None:
+    """Free ``slot`` if ``token`` still owns it, and remove its FIFO file."""
+    base = HEADER_SIZE + slot * SLOT_SIZE
+    state, _, _, cur, _ = SLOT.unpack_from(mm, base)
+    if state and cur == token:
+        mm[base] = 0
+        bump(mm)
+    with contextlib.suppress(OSError):
+        os.unlink(directory / fifo_name(slot, token))
+
+
+def reap_stale(mm: mmap.mmap, directory: Path) -> int:
+    """Remove members whose owner died (its PID is gone, or nobody reads its FIFO) and FIFO
+    files no slot owns (left by a member killed between its FIFO and its slot): a SIGKILLed
+    member cannot clean up after itself. Returns the members removed."""
+    owned: set[str] = set()
+    reaped = 0
+    for slot in range(MAX_MEMBERS):
+        state, _, pid, token, _ = SLOT.unpack_from(mm, HEADER_SIZE + slot * SLOT_SIZE)
+        if not state:
+            continue
+        if pid_alive(pid) and member_alive(directory, slot, token):
+            owned.add(fifo_name(slot, token))
+            continue
+        vacate(mm, directory, slot, token)
+        reaped += 1
+    for p in directory.glob("m-*.fifo"):
+        if p.name not in owned:
+            with contextlib.suppress(OSError):
+                p.unlink()
+    return reaped
+
+
+def free_slot(mm: mmap.mmap, directory: Path) -> int | None:
+    """A free slot, reaping a member that no longer reads its FIFO when the table is full;
+    None when every slot is in use."""
+    for reap in (False, True):
+        for slot in range(MAX_MEMBERS):
+            state, _, _pid, token, _ = SLOT.unpack_from(mm, HEADER_SIZE + slot * SLOT_SIZE)
+            if state == 0:
+                return slot
+            if reap and not member_alive(directory, slot, token):
+                vacate(mm, directory, slot, token)
+                return slot
+    return None
+

@@ -35,7 +35,7 @@ import can
 from can.typechecking import CanFilter
 
 from firmware_sim.lateness import LatenessHistogram
-from hil.bus.connection import open_bus
+from hil.bus.connection import batch_sender, open_bus
 from hil.errors import BusTimeoutError, ConfigError
 from hil.lifeline import ParentWatch
 from hil.plants.base import PlantModel, SensorFrame
@@ -119,6 +119,7 @@ class PlantRunner:
         #: times the record was rotated to ``<record>.1``
         self.record_rotations = 0
         self.bus = bus
+        self._send_many = batch_sender(bus)
         self.period_s = period_s
         self.barrier_timeout_s = barrier_timeout_s
         self.codec = Codec()
@@ -173,8 +174,14 @@ class PlantRunner:
                                         period_us=min(65535, round(self.period_s * 1e6))))
 
     def _send(self, frames: list[SensorFrame]) -> None:
+        """One stage's frames: sent together (:func:`hil.bus.connection.batch_sender`), or
+        one by one when the latency log stamps each as it leaves."""
+        encode = self.codec.encode
+        if self._send_many is not None and self._latency_path is None:
+            self._send_many([encode(sf.name, sf.node, **sf.signals) for sf in frames])
+            return
         for sf in frames:
-            self.bus.send(self.codec.encode(sf.name, sf.node, **sf.signals))
+            self.bus.send(encode(sf.name, sf.node, **sf.signals))
             if self._latency_path is not None and "seq" in sf.signals:
                 self._latency.append(("tx", sf.name, sf.node, sf.signals["seq"],
                                       time.monotonic_ns()))

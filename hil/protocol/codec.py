@@ -261,8 +261,12 @@ class Codec:
             raw = 0
             for sname, start, mask, _, lo, hi in plan:
                 v = signals.get(sname)
-                if type(v) is not int or not lo <= v <= hi:
-                    break  # cantools gives the exact refusal (or converts a float)
+                if type(v) is not int:  # an IntEnum (AckResult...) or bool is an int too
+                    if not isinstance(v, int):
+                        break  # cantools gives the exact refusal (or converts a float)
+                    signals[sname] = v = int(v)  # (``signals`` is this call's own dict)
+                if not lo <= v <= hi:
+                    break  # cantools gives the exact refusal
                 raw |= (v & mask) << start
             else:
                 return EncodedMessage(fid, raw.to_bytes(length, "little"), fd, exact_db,

@@ -44,6 +44,7 @@ class GroundStation:
         self.target_system = 1
         self.target_component = 1
         self._next_hb = 0.0
+        self._last_ts1 = 0  # the last sync's TIMESYNC ts1 (ns, unique)
         self.last_heartbeat: Any = None
 
     def close(self) -> None:
@@ -137,9 +138,11 @@ class GroundStation:
         return dict(got.values())
 
     def _param_exchange(self, send: Callable[[], None], name: str, timeout_s: float,
-                        retries: int) -> float:
+                        retries: int, *, settle: bool = False) -> float:
         """Send, wait up to ``timeout_s`` for PARAM_VALUE ``name``; resend up to ``retries``
-        times in all, as QGroundControl and MAVProxy do (both requests are idempotent)."""
+        times in all, as QGroundControl and MAVProxy do (both requests are idempotent).
+        ``settle``: then :meth:`sync`, and the value is the last PARAM_VALUE ``name`` before
+        the sync's answer."""
         self.drain()
         for attempt in range(retries):
             send()
@@ -150,8 +153,45 @@ class GroundStation:
                 if attempt == retries - 1:
                     raise
                 continue
-            return float(m.param_value)
+            return self._settled(name, float(m.param_value), timeout_s) if settle \
+                else float(m.param_value)
         raise PeerTimeoutError(f"no PARAM_VALUE {name}")  # pragma: no cover (retries >= 1)
+
+    def _settled(self, name: str, value: float, timeout_s: float) -> float:
+        """The last PARAM_VALUE ``name`` (``value`` the first) before a :meth:`sync`."""
+        values = [value]
+
+        def seen(m: Any) -> None:
+            if m.get_type() == "PARAM_VALUE" and m.param_id == name:
+                values.append(float(m.param_value))
+
+        self.sync(timeout_s, seen)
+        return values[-1]
+
+    def sync(self, timeout_s: float | None = None,
+             seen: Callable[[Any], object] | None = None) -> bool:
+        """A round trip through the vehicle: a TIMESYNC request (``tc1`` = 0, a ``ts1`` of
+        its own) and its answer. The vehicle answers in order, so every message it sent
+        before that answer has then been read (each passed to ``seen``). False when no
+        answer came within ``timeout_s`` (default 1.5 s × ``patience``): a vehicle that does
+        not answer TIMESYNC.
+        """
+        timeout_s = 1.5 * self.patience if timeout_s is None else timeout_s
+        ts1 = self._last_ts1 = max(time.monotonic_ns(), self._last_ts1 + 1)
+        self.conn.mav.timesync_send(0, ts1)
+
+        def answer(m: Any) -> bool:
+            if m.get_type() == "TIMESYNC" and m.tc1 != 0 and m.ts1 == ts1:
+                return True
+            if seen is not None:
+                seen(m)
+            return False
+
+        try:
+            self.wait(answer, timeout_s, "TIMESYNC answer")
+        except PeerTimeoutError:
+            return False
+        return True
 
     def read_param(self, name: str, timeout_s: float | None = None, retries: int = 3) -> float:
         """PARAM_REQUEST_READ by name; the value from the answering PARAM_VALUE.
@@ -167,13 +207,20 @@ class GroundStation:
                   retries: int = 3) -> float:
         """PARAM_SET; returns the value the vehicle reports as stored (old one if refused).
 
+        The whole answer is taken (:meth:`sync` after the first PARAM_VALUE): hilgate's
+        gateway echoes the requested value to the requester and then sends every link the
+        value held (the nearest Q value), and the stored value is that last one. A
+        :meth:`read_param` right after would otherwise take the held-value message as its
+        answer, before the vehicle has read the parameter back.
+
         :param timeout_s: wait per try, s (default 1.5 s × ``patience``).
         """
         return self._param_exchange(
             lambda: self.conn.mav.param_set_send(
                 self.target_system, self.target_component, name.encode(), float(value),
                 mav.MAV_PARAM_TYPE_REAL32),
-            name, 1.5 * self.patience if timeout_s is None else timeout_s, retries)
+            name, 1.5 * self.patience if timeout_s is None else timeout_s, retries,
+            settle=True)
 
     def command(self, command: int, *params: float, timeout_s: float | None = None,
                 retries: int = 3) -> int:
