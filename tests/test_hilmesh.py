@@ -9,6 +9,7 @@ import struct
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -22,7 +23,7 @@ SEQ = struct.Struct("<HI")
 
 
 @pytest.fixture
-def channel(tmp_path: Path) -> MeshChannel:
+def channel(tmp_path: Path) -> Iterator[MeshChannel]:
     ch = MeshChannel(runtime_dir=tmp_path)
     yield ch
     ch.close()
@@ -38,6 +39,23 @@ def drain(bus: can.BusABC, idle_s: float = 0.5) -> list[tuple[int, int]]:
     while (msg := bus.recv(idle_s)) is not None:
         out.append(SEQ.unpack_from(bytes(msg.data)))
     return out
+
+
+def test_overload_of_batched_sends_is_counted_per_frame(channel: MeshChannel) -> None:
+    """send_many into a FIFO that fills: each write lost whole, its frames counted."""
+    tx, rx = can.Bus(**channel.bus_kwargs()), can.Bus(**channel.bus_kwargs())
+    try:
+        assert isinstance(tx, MeshBus) and isinstance(rx, MeshBus)
+        n = 60_000
+        for i in range(0, n, 3):
+            tx.send_many([frame(1, i), frame(1, i + 1), frame(1, i + 2)])
+        assert rx.dropped > 0 and rx.dropped % 3 == 0
+        got = drain(rx)
+        assert len(got) + rx.dropped == n
+        assert [s for _, s in got] == list(range(len(got)))  # whole batches, in order
+    finally:
+        tx.shutdown()
+        rx.shutdown()
 
 
 def test_overload_is_counted_and_survivors_keep_order(channel: MeshChannel) -> None:

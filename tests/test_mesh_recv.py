@@ -19,6 +19,7 @@ import can
 import pytest
 
 from hil.bus.channel import channel_dir
+from hil.bus.connection import batch_sender
 from hil.bus.mesh import MeshBus, MeshChannel
 from hil.bus.meshreg import open_channel_lock
 
@@ -191,3 +192,39 @@ def test_settle_waits_for_a_send_in_progress(channel: MeshChannel) -> None:
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_send_many_is_sends_in_order_routed_per_frame(channel: MeshChannel) -> None:
+    """send_many: each frame its own record, in order, each member getting the frames its
+    filters take; more frames than one write holds; an invalid frame: none sent."""
+    tx, a, b = join(channel), join(channel), join(channel, fd=False)
+    try:
+        b.set_filters([{"can_id": 0x200, "can_mask": 0x700}])
+        frames = [std(0x100 + 0x100 * (k % 2), k) for k in range(120)]  # > one write
+        tx.send(std(0x300, 200))
+        tx.send_many(frames)
+        tx.send(std(0x200, 201))
+        got_a = []
+        while (m := a.recv(timeout=0.5)) is not None:
+            got_a.append((m.arbitration_id, m.data[0]))
+        assert got_a == [(0x300, 200), *[(f.arbitration_id, f.data[0]) for f in frames],
+                         (0x200, 201)]
+        got_b = []
+        while (m := b.recv(timeout=0.2)) is not None:
+            got_b.append((m.arbitration_id, m.data[0]))
+        assert got_b == [(f.arbitration_id, f.data[0]) for f in frames
+                         if f.arbitration_id == 0x200] + [(0x200, 201)]
+        fd = can.Message(arbitration_id=0x200, is_extended_id=False, is_fd=True,
+                         data=bytes(12))
+        with pytest.raises(can.CanOperationError):
+            b.send_many([std(0x200, 1), fd])  # b is a classic bus: an FD frame is refused
+        assert a.recv(timeout=0.2) is None  # ... and the good one before it was not sent
+        assert batch_sender(tx) == tx.send_many
+        virtual = can.Bus(interface="virtual", channel="send_many_test")
+        try:
+            assert batch_sender(virtual) is None
+        finally:
+            virtual.shutdown()
+    finally:
+        for bus in (tx, a, b):
+            bus.shutdown()
