@@ -195,6 +195,7 @@ class MeshBus(can.BusABC):
         self._buf = b""
         self._pos = 0
         self._lock_fd = self._rfd = self._wfd = -1
+        self._epoll: select.epoll | None = None  # made on the first long wait
         self._mm: mmap.mmap | None = None
         self._fifo = ""
         #: members of dead processes removed when this bus joined
@@ -546,8 +547,9 @@ class MeshBus(can.BusABC):
 
     def _wait(self, deadline_ns: int) -> bool:
         """Wait until the FIFO is readable (True) or the monotonic ``deadline_ns`` passes
-        (False; 0: no deadline). ``select``: its timeout has µs resolution (``poll`` rounds
-        up to whole ms)."""
+        (False; 0: no deadline). With 2 ms or more to wait, ``epoll`` (half the CPU of a
+        ``select`` call on the 2-vCPU EPYC, 1.1 against 2.3 µs, 2026-12-17); below, ``select``,
+        whose timeout has µs resolution (``epoll`` rounds up to whole ms)."""
         while True:
             if deadline_ns:
                 left = (deadline_ns - time.monotonic_ns()) / 1e9
@@ -556,13 +558,23 @@ class MeshBus(can.BusABC):
             else:
                 left = _FOREVER_S
             try:
-                if select.select([self._rfd], [], [], left)[0]:
+                if left >= 0.002:
+                    ep = self._epoll
+                    if ep is None:
+                        ep = self._epoll = select.epoll(1)
+                        ep.register(self._rfd, select.EPOLLIN)
+                    if ep.poll(left - 0.001, 1):  # rounded up to whole ms: at most the left
+                        return True
+                elif select.select([self._rfd], [], [], left)[0]:
                     return True
             except (OSError, ValueError) as exc:
                 raise can.CanOperationError(f"hilmesh receive failed: {exc}") from exc
 
     # --- closing --------------------------------------------------------------------------
     def _release(self) -> None:
+        if self._epoll is not None:
+            self._epoll.close()
+            self._epoll = None
         for p in self._peers:
             os.close(p.fd)
         self._peers = []
