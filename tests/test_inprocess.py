@@ -11,10 +11,13 @@ race the plant's next frames to the logger). So there the log is compared per no
 plant's own frames with their stamps (:func:`hil.rig.inprocess.compare_runs`).
 
 Cost (CI budget): a multi-process run takes 15-35 s on the loaded 2-vCPU machine (mostly
-start-up), so this file runs two both ways: the shipped single-node ``os4_motor_step`` whole,
+start-up), so this file runs three both ways: the shipped single-node ``os4_motor_step`` whole,
 and the six-node ``os4_recovery_pd`` cut to its first 0.8 s (past the release at 0.5 s; its
 checks are not meant for that length, so only the equality is asserted) — about 2 to 3
-minutes there in all. Every shipped scenario, whole, is compared both ways by
+minutes there in all; and the single-node ``cmg_ecp750`` cut to its first 25.2 s, past the
+``param_set`` at 25 s (the ground station's read-back of a parameter the gateway holds as a Q
+value once raced the next steps: the whole ``can.log`` must match; about 10 s more). Every
+shipped scenario, whole, is compared both ways by
 ``benchmarks/bench_scenarios.py`` (its ``identical`` field), not here. A multi-process reference
 run that fails (its wall-clock timeouts on a loaded machine) is run once more, with a warning.
 """
@@ -45,7 +48,8 @@ from hil.rig.scenario import builtin_scenarios, load_scenario, resolve_settings
 
 #: the scenarios compared here: UDP port (two from it), simulated s (None: the whole scenario)
 COMPARED: dict[str, tuple[int, float | None]] = {"os4_motor_step": (46650, None),
-                                                 "os4_recovery_pd": (46652, 0.8)}
+                                                 "os4_recovery_pd": (46652, 0.8),
+                                                 "cmg_ecp750": (46654, 25.2)}
 
 
 def _msg(aid: int, data: bytes = b"") -> can.Message:
@@ -202,5 +206,8 @@ def test_inprocess_time_series_and_can_log_are_the_processes(
     assert mrun.get("param_read") == srun.get("param_read")
     assert [c["result"] for c in mrun.get("commands", [])] == \
         [c["result"] for c in srun.get("commands", [])]
-    for f in ("report.png", "metrics.json", "gateway.tlog", "run.mcap"):
+    for f in ("metrics.json", "gateway.tlog", "run.mcap"):
         assert (single.out_dir / f).stat().st_size > 0
+    figures = sorted(p.name for p in single.out_dir.glob("*.png"))  # report.png, CMG fig6...
+    assert figures and figures == sorted(p.name for p in multi.out_dir.glob("*.png"))
+    assert all((single.out_dir / f).stat().st_size > 0 for f in figures)
