@@ -1,8 +1,9 @@
 """A checked on-disk cache for designs that take more than a few tens of ms (H∞, dlqr, ranges).
 
 An entry is one JSON file named by the SHA-256 of its *key*: the design's inputs, the versions
-of the numerical libraries, and the digest of the source files that compute it (so an edit of
-the design code is a different key, never a stale hit). The file carries its own key and the
+of the numerical libraries (numpy, scipy, python-control, and slycot or its absence), and the
+digest of the source files that compute it (so an edit of the design code is a different key,
+never a stale hit). The file carries its own key and the
 SHA-256 of its payload; an entry whose key or digest does not match, or that does not parse,
 is rebuilt and rewritten, never trusted. Writes are atomic (temp file + ``os.replace``), so a
 process killed mid-write leaves no half entry; stale temp files are removed on the next write.
@@ -52,7 +53,11 @@ __all__ = ["CacheResult", "blas_threads", "cache_dir", "cached_design", "source_
 log = logging.getLogger(__name__)
 
 FORMAT = 1
-_LIBS = ("numpy", "scipy", "control")
+#: the libraries a design's floats can depend on; slycot too: python-control takes its paths
+#: (minreal, conversions) when it is installed, and the CMG's design came out another way
+#: without it (payload 664c69c2 against 2dd9a6c5, 2026-12-18) — a runtime-only install has no
+#: slycot, a test install has, and the two share the cache folder
+_LIBS = ("numpy", "scipy", "control", "slycot")
 _STALE_TMP_S = 3600.0
 
 

@@ -150,3 +150,32 @@ def test_blas_threads_of_a_build(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("HILGATE_DESIGN_BLAS_THREADS", "two")
     with pytest.raises(ConfigError, match="HILGATE_DESIGN_BLAS_THREADS"):
         cached_design("t", {}, MODS, lambda: 1)
+
+
+def test_slycot_installed_or_not_are_two_entries(cache: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """python-control's results depend on whether slycot is installed: a design built without
+    it (a runtime-only install) is not served where it is installed (a test install), nor the
+    other way round, though both use one cache folder."""
+    import importlib.metadata
+
+    real = importlib.metadata.version
+
+    def without_slycot(lib: str) -> str:
+        if lib == "slycot":
+            raise importlib.metadata.PackageNotFoundError(lib)
+        return real(lib)
+
+    def with_slycot(lib: str) -> str:
+        return "0.6.0" if lib == "slycot" else real(lib)
+
+    with_build, without_build = Counter({"x": 1}), Counter({"x": 2})
+    monkeypatch.setattr(importlib.metadata, "version", with_slycot)
+    assert cached_design("s", {}, MODS, with_build).payload == {"x": 1}
+    monkeypatch.setattr(importlib.metadata, "version", without_slycot)
+    r = cached_design("s", {}, MODS, without_build)
+    assert (r.status, r.payload, without_build.calls) == ("built", {"x": 2}, 1)
+    monkeypatch.setattr(importlib.metadata, "version", with_slycot)
+    r = cached_design("s", {}, MODS, with_build)
+    assert (r.status, r.payload, with_build.calls) == ("hit", {"x": 1}, 1)
+    assert len(list(cache.glob("s-*.json"))) == 2
