@@ -74,7 +74,7 @@ class NcfsynInfo:
 
 def _as_ss(sys: object, name: str) -> ct.StateSpace:
     if isinstance(sys, ct.TransferFunction):
-        sys = ct.tf2ss(sys)
+        sys = ct.tf2ss(sys, method="scipy")
     if not isinstance(sys, ct.StateSpace):
         raise ConfigError(f"{name}: expected a control.StateSpace or TransferFunction, "
                           f"got {type(sys).__name__}")

@@ -32,7 +32,7 @@ import scipy.linalg as sla
 
 from hil.errors import ConfigError
 
-__all__ = ["balanced_ss", "minreal_ss", "modal_ss", "single_linkage"]
+__all__ = ["balanced_ss", "evaluate_ss", "minreal_ss", "modal_ss", "single_linkage"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -448,3 +448,24 @@ def modal_ss(sys: ct.StateSpace, *, cluster_rtol: float = 1e-2, repeat_rtol: flo
                    for kind, _, _, lam in spans],
         "noise_gap": gap}
     return ct.ss(ar, br, cr, dr, sys.dt), facts
+
+
+def evaluate_ss(sys: ct.StateSpace, points: npt.ArrayLike) -> npt.NDArray[np.complex128]:
+    """``C (x·I − A)⁻¹ B + D`` at each complex ``x`` of ``points`` (s or z), shape
+    ``(len(points), outputs, inputs)``, with numpy alone.
+
+    ``sys(x)`` of python-control takes slycot's ``tb05ad`` when slycot is installed and numpy
+    otherwise, and the two differ beyond the last bits on ill-conditioned realizations (a UGV
+    reduction error read 1.1e-4 with slycot, 3.2e-7 without, 2026-12-18): what a design
+    reports must not depend on an optional package.
+    """
+    a = np.asarray(sys.A, dtype=float)
+    b, c, d = (np.asarray(m, dtype=float) for m in (sys.B, sys.C, sys.D))
+    x = np.atleast_1d(np.asarray(points, dtype=complex))
+    if a.shape[0] == 0:
+        return np.broadcast_to(d.astype(complex), (x.size, *d.shape)).copy()
+    eye = np.eye(a.shape[0])
+    sol = np.linalg.solve(x[:, None, None] * eye - a, np.broadcast_to(b, (x.size, *b.shape)))
+    out: npt.NDArray[np.complex128] = c @ sol + d
+    return out
+

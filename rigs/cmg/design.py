@@ -74,6 +74,16 @@ def _pos_finite(name: str, value: float) -> float:
     return v
 
 
+def _dc_gain(sys: ct.StateSpace) -> np.ndarray:
+    """``C (0·I − A)⁻¹ B + D``, real part (:func:`controllers.minreal.evaluate_ss`): with slycot
+    installed ``control.dcgain`` takes slycot's ``tb05ad``, whose last bits differ, and the
+    whole design with them (the payload came out two ways, with and without slycot,
+    2026-12-18)."""
+    from controllers.minreal import evaluate_ss
+
+    return np.asarray(evaluate_ss(sys, [0j])[0].real, dtype=float)
+
+
 def cmg_weights(omega_nut: float) -> tuple[ct.StateSpace, ct.StateSpace]:
     """The paper's weights (W1, W2) for a nutation frequency ``omega_nut`` in rad/s.
 
@@ -84,7 +94,7 @@ def cmg_weights(omega_nut: float) -> tuple[ct.StateSpace, ct.StateSpace]:
     # V22(s)/V22(0) = (200/wn²)(s² + wn²)/((s+10)(s+20)); times 2
     k = 2.0 * 200.0 / wn**2
     v22 = ct.tf([k, 0.0, k * wn**2], [1.0, 30.0, 200.0])
-    w2 = ct.append(ct.ss([], [], [], [[2.0]]), ct.tf2ss(v22))
+    w2 = ct.append(ct.ss([], [], [], [[2.0]]), ct.tf2ss(v22, method="scipy"))
     return w1, w2
 
 
@@ -189,7 +199,7 @@ def cmg_hinf_design(
     pw = wn if prewarp else None
     kd = ct.sample_system(k, ts, "tustin", prewarp_frequency=pw)
     ky = ct.series(w2, info.Kinf)
-    kr = ct.ss([], [], [], np.asarray(ct.dcgain(ky), dtype=float).reshape(2, 2))
+    kr = ct.ss([], [], [], _dc_gain(ky))
     diff = ct.ss([], [], [], np.hstack([np.eye(2), -np.eye(2)]))
     k2 = ct.series(ct.append(kr, ky), diff, w1)
     k2d = ct.sample_system(k2, ts, "tustin", prewarp_frequency=pw)

@@ -62,6 +62,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controllers.hinf import NcfsynInfo, ncfmargin, ncfsyn
+from controllers.minreal import evaluate_ss
 from hil.errors import ConfigError
 from rigs.ugv.plant import TS, UGVParams, linearize_roll
 
@@ -119,7 +120,7 @@ def rfl_model(p: UGVParams | None = None, *, lag: bool = True) -> ct.StateSpace:
     ll = np.array([[q.M * q.g * q.r_w / q.I_xx, 0.0]])
     a = ac + bc @ (r * ll)
     roll = ct.ss(a, bc, [[1.0, 0.0]], [[0.0]])
-    return ct.ss(ct.series(actuator_lag(q), roll)) if lag else roll
+    return ct.ss(ct.series(_as_ss(actuator_lag(q)), roll)) if lag else roll
 
 
 def jacobian_model(p: UGVParams | None = None, *, lag: bool = True) -> ct.StateSpace:
@@ -128,7 +129,7 @@ def jacobian_model(p: UGVParams | None = None, *, lag: bool = True) -> ct.StateS
     q = UGVParams() if p is None else p
     a, b = linearize_roll(q)
     roll = ct.ss(a, b, [[1.0, 0.0]], [[0.0]])
-    return ct.ss(ct.series(actuator_lag(q), roll)) if lag else roll
+    return ct.ss(ct.series(_as_ss(actuator_lag(q)), roll)) if lag else roll
 
 
 def w1_of(k: float, poles: Sequence[float], zeros: Sequence[float]) -> ct.TransferFunction:
@@ -144,16 +145,21 @@ def _resp(num: FloatArray, den: FloatArray, w: FloatArray) -> npt.NDArray[np.com
     return out
 
 
+def _as_ss(sys: ct.StateSpace | ct.TransferFunction) -> ct.StateSpace:
+    """A state space; a transfer function converted as python-control does without slycot."""
+    return ct.tf2ss(sys, method="scipy") if isinstance(sys, ct.TransferFunction) else sys
+
+
 def b_margin(ps: ct.StateSpace | ct.TransferFunction, c: ct.StateSpace | ct.TransferFunction,
              w: FloatArray | None = None) -> float:
     """b(Ps, C) = ‖[Ps; I](I + C·Ps)⁻¹[C I]‖∞⁻¹ for SISO, negative-feedback C (appendix, with
     C → −C), on a frequency grid (default 20000 points 1e-4..1e4 rad/s); 0 if unstable."""
-    cl = ct.feedback(ct.ss(ps), ct.ss(c))
+    cl = ct.feedback(_as_ss(ps), _as_ss(c))
     if np.any(np.real(cl.poles()) >= 0):
         return 0.0
     ww = np.logspace(-4, 4, 20000) if w is None else w
-    pr = np.asarray(ct.ss(ps)(1j * ww)).reshape(-1)
-    cr = np.asarray(ct.ss(c)(1j * ww)).reshape(-1)
+    pr = evaluate_ss(_as_ss(ps), 1j * ww).reshape(-1)
+    cr = evaluate_ss(_as_ss(c), 1j * ww).reshape(-1)
     g = np.sqrt((1 + np.abs(pr) ** 2) * (1 + np.abs(cr) ** 2)) / np.abs(1 + pr * cr)
     return float(1.0 / np.max(g))
 
@@ -202,9 +208,19 @@ class WeightSearch:
     max_gradient_db_dec: float
 
 
+def _siso_tf(g: ct.StateSpace) -> ct.TransferFunction:
+    """``control.tf(g)`` as python-control computes it without slycot (``scipy.signal.ss2tf``):
+    with slycot installed it takes ``tb04ad``, whose last bits differ, and the design with them
+    (2026-12-18)."""
+    import scipy.signal
+
+    num, den = scipy.signal.ss2tf(g.A, g.B, g.C, g.D, input=0)
+    return ct.TransferFunction([[num[0]]], [[den]], g.dt)
+
+
 def _shaped_tf(g: ct.StateSpace, k: float, poles: Sequence[float], zeros: Sequence[float]
                ) -> tuple[FloatArray, FloatArray]:
-    gt = ct.tf(g)
+    gt = _siso_tf(g)
     w1 = w1_of(k, poles, zeros)
     num = np.polymul(np.polymul(np.asarray(w1.num[0][0], dtype=float),
                                 np.asarray(gt.num[0][0], dtype=float)), [POST_RAD_S])
@@ -279,7 +295,7 @@ def search_weights(g: ct.StateSpace, *, objective: Objective = "margin",
         best = float(res.fun)
     k, poles, zeros = unpack(v)
     num, den = _shaped_tf(g, k, poles, zeros)
-    emax = ncfmargin(ct.tf2ss(ct.tf(num, den)))
+    emax = ncfmargin(_as_ss(ct.tf(num, den)))
     spread = float(np.min(np.abs(_resp(num, den, lo_w))) / np.max(np.abs(_resp(num, den, hi_w))))
     return WeightSearch(objective=objective, k=k, poles=poles, zeros=zeros,
                         spread_db=20 * math.log10(spread), emax=emax, eps=emax / FACTOR,

@@ -143,10 +143,12 @@ def reduction_error(full: ct.StateSpace, reduced: ct.StateSpace, n: int = 2000) 
     (discrete systems, same dt; SISO)."""
     import numpy as np
 
+    from controllers.minreal import evaluate_ss
+
     w = np.logspace(-3, 0, n) * math.pi / float(full.dt)
     z = np.exp(1j * w * float(full.dt))
-    rf = np.asarray(full(z)).reshape(-1)
-    rr = np.asarray(reduced(z)).reshape(-1)
+    rf = evaluate_ss(full, z).reshape(-1)
+    rr = evaluate_ss(reduced, z).reshape(-1)
     return float(np.max(np.abs(rf - rr)) / np.max(np.abs(rf)))
 
 
