@@ -8,7 +8,7 @@ import control as ct
 import numpy as np
 import pytest
 
-from controllers.minreal import balanced_ss, minreal_ss
+from controllers.minreal import balanced_ss, evaluate_ss, minreal_ss
 from hil.errors import ConfigError
 
 
@@ -171,3 +171,19 @@ def test_balanced_refuses_bad_input(bad: str) -> None:
             balanced_ss(ct.ss([[0.5]], [[1.0]], [[1.0]], [[0.0]], 0.01), truncate_rtol=2.0)
         else:
             balanced_ss(ct.tf([1], [1, 0.5], 0.01))
+
+
+def test_evaluate_ss_is_the_transfer_function() -> None:
+    """C (xI − A)⁻¹ B + D at s and z points: a second-order system against its own transfer
+    function's polynomials, a static gain, and a pole (numpy's solve refuses it)."""
+    a = np.array([[0.0, 1.0], [-2.0, -3.0]])  # poles -1, -2
+    sys = ct.ss(a, [[0.0], [1.0]], [[4.0, 1.0]], [[0.5]])
+    x = np.array([0j, 1j, 2.0 + 3.0j, -0.5 + 0.1j])
+    got = evaluate_ss(sys, x)
+    assert got.shape == (4, 1, 1)
+    want = (x + 4.0) / (x**2 + 3.0 * x + 2.0) + 0.5
+    assert np.allclose(got[:, 0, 0], want, rtol=1e-13, atol=0)
+    static = evaluate_ss(ct.ss([], [], [], [[2.0, -1.0]]), [0j, 5j])
+    assert static.shape == (2, 1, 2) and np.all(static == [[2.0, -1.0]])
+    with pytest.raises(np.linalg.LinAlgError):
+        evaluate_ss(sys, [-1.0 + 0j])  # exactly a pole
