@@ -132,7 +132,11 @@ class _Rig:
             gcs.close()
 
     def close(self) -> list[int | None]:
-        codes = _stop(self.procs)
+        # the gateway first: its statistics are the nodes' states during the contract. A node
+        # stopped first says so (its clean stop's NODE_STATUS is state FAULT, no fault bit),
+        # and a gateway still running took that into its statistics (CI, 2026-12-18)
+        gw = [p for p in self.procs if p is self.gateway]
+        codes = _stop(gw) + _stop([p for p in self.procs if p is not self.gateway])
         for log in self.logs:
             log.close()
         self.channel.close()
