@@ -37,7 +37,6 @@ import json
 import logging
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping
 from contextlib import AbstractContextManager, nullcontext
@@ -47,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import ConfigError
+from hil.jsonfile import write_json_atomic
 
 __all__ = ["CacheResult", "blas_threads", "cache_dir", "cached_design", "source_digest"]
 
@@ -169,17 +169,6 @@ def blas_threads() -> AbstractContextManager[object]:
 
 def _write(path: Path, doc: Mapping[str, Any]) -> None:
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        now = time.time()
-        for old in path.parent.glob(".*.tmp"):
-            try:
-                if now - old.stat().st_mtime > _STALE_TMP_S:
-                    old.unlink()
-            except OSError:
-                pass
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(doc, f)
-        os.replace(tmp, path)
+        write_json_atomic(path, dict(doc), stale_s=_STALE_TMP_S)
     except OSError as exc:  # a read-only home must not stop a run: the design is in memory
         log.warning("design cache %s not written: %s", path, exc)

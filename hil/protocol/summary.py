@@ -28,13 +28,13 @@ import hashlib
 import importlib.resources
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from hil.errors import ProtocolError
+from hil.jsonfile import write_json_atomic
 from hil.registry import rig_files
 
 if TYPE_CHECKING:
@@ -261,16 +261,7 @@ def write_entry(path: Path, key: str, payload: Any) -> None:
     """Write cache entry ``path`` atomically (a folder that cannot be written: nothing)."""
     doc = {"key": key, "sha256": _digest(payload), "payload": payload}
     with contextlib.suppress(OSError):  # a read-only home: the parse every time, no error
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".json")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(doc, f)
-            os.replace(tmp, path)
-        except OSError:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
+        write_json_atomic(path, doc)  # (and a killed writer's temporary files swept)
 
 
 @cache
