@@ -32,7 +32,7 @@ import scipy.linalg as sla
 
 from hil.errors import ConfigError, RealizationError
 
-from .minreal import minreal_ss
+from .minreal import minreal_ss, to_ss
 
 __all__ = ["NcfsynInfo", "ncfmargin", "ncfsyn"]
 
@@ -74,7 +74,7 @@ class NcfsynInfo:
 
 def _as_ss(sys: object, name: str) -> ct.StateSpace:
     if isinstance(sys, ct.TransferFunction):
-        sys = ct.tf2ss(sys, method="scipy")
+        sys = to_ss(sys)
     if not isinstance(sys, ct.StateSpace):
         raise ConfigError(f"{name}: expected a control.StateSpace or TransferFunction, "
                           f"got {type(sys).__name__}")

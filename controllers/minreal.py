@@ -32,7 +32,7 @@ import scipy.linalg as sla
 
 from hil.errors import ConfigError
 
-__all__ = ["balanced_ss", "evaluate_ss", "minreal_ss", "modal_ss", "single_linkage"]
+__all__ = ["balanced_ss", "evaluate_ss", "minreal_ss", "modal_ss", "single_linkage", "to_ss"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -448,6 +448,15 @@ def modal_ss(sys: ct.StateSpace, *, cluster_rtol: float = 1e-2, repeat_rtol: flo
                    for kind, _, _, lam in spans],
         "noise_gap": gap}
     return ct.ss(ar, br, cr, dr, sys.dt), facts
+
+
+def to_ss(sys: ct.StateSpace | ct.TransferFunction) -> ct.StateSpace:
+    """A state space; a transfer function converted by scipy (``tf2ss(method="scipy")``),
+    never by slycot's ``td04ad``, which python-control takes when slycot is installed and
+    whose last bits differ (see :func:`evaluate_ss`)."""
+    if isinstance(sys, ct.TransferFunction):
+        return ct.tf2ss(sys, method="scipy")
+    return sys
 
 
 def evaluate_ss(sys: ct.StateSpace, points: npt.ArrayLike) -> npt.NDArray[np.complex128]:

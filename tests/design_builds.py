@@ -9,7 +9,9 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -48,16 +50,24 @@ def build_modes(tmp_path_factory: pytest.TempPathFactory, prefix: str, payload: 
     :param coefs: an expression of the payload ``p`` giving its integer coefficients.
     """
     code = CODE.format(payload=payload, coefs=coefs)
+    return run_fresh(code, MODES, lambda mode: tmp_path_factory.mktemp(f"{prefix}_cache_{mode}"))
+
+
+def run_fresh(code: str, modes: Sequence[str], cache_for: Callable[[str], Path]
+              ) -> dict[str, dict[str, Any]]:
+    """Run ``code`` once per mode (``sys.argv[1]``), each in a fresh process at once with the
+    design cache ``cache_for(mode)`` and no BLAS thread settings from the environment; per
+    mode, the JSON document its last output line holds."""
     procs = {}
-    for mode in MODES:
-        cache = tmp_path_factory.mktemp(f"{prefix}_cache_{mode}")
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "HILGATE_DESIGN_CACHE": str(cache)}
+    for mode in modes:
+        env = {**os.environ, "PYTHONPATH": str(ROOT),
+               "HILGATE_DESIGN_CACHE": str(cache_for(mode))}
         for var in ("HILGATE_DESIGN_BLAS_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
             env.pop(var, None)
         procs[mode] = subprocess.Popen([sys.executable, "-c", code, mode], cwd=ROOT, env=env,
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                        text=True)
-    out: dict[str, dict[str, object]] = {}
+    out: dict[str, dict[str, Any]] = {}
     for mode, proc in procs.items():
         stdout, stderr = proc.communicate(timeout=600)
         assert proc.returncode == 0, f"{mode}: {stderr[-800:]}"

@@ -13,15 +13,10 @@ one with slycot hidden from imports, and the integer program and the float twin 
 from __future__ import annotations
 
 import importlib.util
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parent.parent
+from design_builds import run_fresh
 
 CODE = """
 import importlib.util, json, sys
@@ -43,25 +38,13 @@ RIGS = {
 }
 
 
-def _build(tmp_path: Path, rig: str, mode: str) -> subprocess.Popen[str]:
-    module, pick = RIGS[rig]
-    env = {**os.environ, "PYTHONPATH": str(ROOT),
-           "HILGATE_DESIGN_CACHE": str(tmp_path / f"{rig}_{mode}")}
-    return subprocess.Popen([sys.executable, "-c", CODE.format(module=module, pick=pick), mode],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("slycot") is None,
                     reason="slycot not installed: nothing to compare against")
 @pytest.mark.parametrize("rig", sorted(RIGS))
 def test_the_controller_is_the_same_with_and_without_slycot(tmp_path: Path, rig: str) -> None:
-    procs = {mode: _build(tmp_path, rig, mode) for mode in ("installed", "hidden")}
-    out = {}
-    for mode, proc in procs.items():
-        stdout, stderr = proc.communicate(timeout=600)
-        assert proc.returncode == 0, f"{rig} {mode}: {stderr[-800:]}"
-        out[mode] = json.loads(stdout.strip().splitlines()[-1])
+    module, pick = RIGS[rig]
+    out = run_fresh(CODE.format(module=module, pick=pick), ("installed", "hidden"),
+                    lambda mode: tmp_path / f"{rig}_{mode}")
     assert out["hidden"]["slycot"] is False
     assert out["installed"]["controller"] == out["hidden"]["controller"]

@@ -76,6 +76,7 @@ import can
 from hil.bus.channel import init_channel_bus
 from hil.bus.meshreg import (
     FIFO_BYTES,
+    GEN_OFFSET,
     HEADER,
     HEADER_SIZE,
     MAGIC,
@@ -110,7 +111,7 @@ MAX_FILTERS = 16
 # the registry's layout: :mod:`hil.bus.meshreg`
 _MAGIC, _VERSION, _HEADER, _HEADER_SIZE = MAGIC, VERSION, HEADER, HEADER_SIZE
 _SLOT, _SLOT_SIZE = SLOT, SLOT_SIZE
-_GEN_OFFSET = 8
+_GEN_OFFSET = GEN_OFFSET
 _SEQ_OFFSET = 16
 _U64 = struct.Struct("<Q")
 _DROPS_OFFSET = 16  # within a slot

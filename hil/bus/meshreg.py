@@ -30,9 +30,9 @@ from pathlib import Path
 
 from hil.bus.loopback import LocalChannel
 
-__all__ = ["FIFO_BYTES", "MAX_MEMBERS", "MeshChannel", "bump", "fifo_alive", "fifo_name",
-           "free_slot", "grow_fifo", "member_alive", "open_channel_lock", "pid_alive",
-           "reap_stale", "sweep_dead_channels", "vacate"]
+__all__ = ["FIFO_BYTES", "GEN_OFFSET", "MAX_MEMBERS", "MeshChannel", "bump", "fifo_alive",
+           "fifo_name", "free_slot", "grow_fifo", "member_alive", "open_channel_lock",
+           "pid_alive", "reap_stale", "sweep_dead_channels", "vacate"]
 
 #: Members per channel.
 MAX_MEMBERS = 64
@@ -46,7 +46,9 @@ HEADER_SIZE = 64
 SLOT = struct.Struct("<BBxxIQQ")
 SLOT_SIZE = 256
 REGISTRY_SIZE = HEADER_SIZE + MAX_MEMBERS * SLOT_SIZE
-_GEN = struct.Struct("<Q")  # the header's generation, at byte 8
+#: byte offset of the header's generation (bumped on every membership or filter change)
+GEN_OFFSET = 8
+_U64 = struct.Struct("<Q")
 #: a channel directory without a lock file older than this (s, by its mtime) is swept
 ORPHAN_AGE_S = 60.0
 
@@ -246,7 +248,7 @@ class MeshChannel(LocalChannel):
 # --- the member table (every function: channel lock held, ``mm`` the mapped registry) ------
 def bump(mm: mmap.mmap) -> None:
     """Bump the registry's generation: every member re-reads the table before its next send."""
-    _GEN.pack_into(mm, 8, _GEN.unpack_from(mm, 8)[0] + 1)
+    _U64.pack_into(mm, GEN_OFFSET, _U64.unpack_from(mm, GEN_OFFSET)[0] + 1)
 
 
 def member_alive(directory: Path, slot: int, token: int) -> bool:

@@ -45,6 +45,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controllers.hinf import Method, NcfsynInfo, ncfsyn
+from controllers.minreal import evaluate_ss, to_ss
 from hil.errors import ConfigError
 from rigs.cmg.plant import RPM, TS, CMGParams, DACModel, linearize, nutation_frequency
 
@@ -79,8 +80,6 @@ def _dc_gain(sys: ct.StateSpace) -> np.ndarray:
     installed ``control.dcgain`` takes slycot's ``tb05ad``, whose last bits differ, and the
     whole design with them (the payload came out two ways, with and without slycot,
     2026-12-18)."""
-    from controllers.minreal import evaluate_ss
-
     return np.asarray(evaluate_ss(sys, [0j])[0].real, dtype=float)
 
 
@@ -94,7 +93,7 @@ def cmg_weights(omega_nut: float) -> tuple[ct.StateSpace, ct.StateSpace]:
     # V22(s)/V22(0) = (200/wn²)(s² + wn²)/((s+10)(s+20)); times 2
     k = 2.0 * 200.0 / wn**2
     v22 = ct.tf([k, 0.0, k * wn**2], [1.0, 30.0, 200.0])
-    w2 = ct.append(ct.ss([], [], [], [[2.0]]), ct.tf2ss(v22, method="scipy"))
+    w2 = ct.append(ct.ss([], [], [], [[2.0]]), to_ss(v22))
     return w1, w2
 
 

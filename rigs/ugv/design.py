@@ -62,7 +62,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controllers.hinf import NcfsynInfo, ncfmargin, ncfsyn
-from controllers.minreal import evaluate_ss
+from controllers.minreal import evaluate_ss, to_ss
 from hil.errors import ConfigError
 from rigs.ugv.plant import TS, UGVParams, linearize_roll
 
@@ -120,7 +120,7 @@ def rfl_model(p: UGVParams | None = None, *, lag: bool = True) -> ct.StateSpace:
     ll = np.array([[q.M * q.g * q.r_w / q.I_xx, 0.0]])
     a = ac + bc @ (r * ll)
     roll = ct.ss(a, bc, [[1.0, 0.0]], [[0.0]])
-    return ct.ss(ct.series(_as_ss(actuator_lag(q)), roll)) if lag else roll
+    return ct.ss(ct.series(to_ss(actuator_lag(q)), roll)) if lag else roll
 
 
 def jacobian_model(p: UGVParams | None = None, *, lag: bool = True) -> ct.StateSpace:
@@ -129,7 +129,7 @@ def jacobian_model(p: UGVParams | None = None, *, lag: bool = True) -> ct.StateS
     q = UGVParams() if p is None else p
     a, b = linearize_roll(q)
     roll = ct.ss(a, b, [[1.0, 0.0]], [[0.0]])
-    return ct.ss(ct.series(_as_ss(actuator_lag(q)), roll)) if lag else roll
+    return ct.ss(ct.series(to_ss(actuator_lag(q)), roll)) if lag else roll
 
 
 def w1_of(k: float, poles: Sequence[float], zeros: Sequence[float]) -> ct.TransferFunction:
@@ -145,21 +145,16 @@ def _resp(num: FloatArray, den: FloatArray, w: FloatArray) -> npt.NDArray[np.com
     return out
 
 
-def _as_ss(sys: ct.StateSpace | ct.TransferFunction) -> ct.StateSpace:
-    """A state space; a transfer function converted as python-control does without slycot."""
-    return ct.tf2ss(sys, method="scipy") if isinstance(sys, ct.TransferFunction) else sys
-
-
 def b_margin(ps: ct.StateSpace | ct.TransferFunction, c: ct.StateSpace | ct.TransferFunction,
              w: FloatArray | None = None) -> float:
     """b(Ps, C) = ‖[Ps; I](I + C·Ps)⁻¹[C I]‖∞⁻¹ for SISO, negative-feedback C (appendix, with
     C → −C), on a frequency grid (default 20000 points 1e-4..1e4 rad/s); 0 if unstable."""
-    cl = ct.feedback(_as_ss(ps), _as_ss(c))
+    cl = ct.feedback(to_ss(ps), to_ss(c))
     if np.any(np.real(cl.poles()) >= 0):
         return 0.0
     ww = np.logspace(-4, 4, 20000) if w is None else w
-    pr = evaluate_ss(_as_ss(ps), 1j * ww).reshape(-1)
-    cr = evaluate_ss(_as_ss(c), 1j * ww).reshape(-1)
+    pr = evaluate_ss(to_ss(ps), 1j * ww).reshape(-1)
+    cr = evaluate_ss(to_ss(c), 1j * ww).reshape(-1)
     g = np.sqrt((1 + np.abs(pr) ** 2) * (1 + np.abs(cr) ** 2)) / np.abs(1 + pr * cr)
     return float(1.0 / np.max(g))
 
@@ -295,7 +290,7 @@ def search_weights(g: ct.StateSpace, *, objective: Objective = "margin",
         best = float(res.fun)
     k, poles, zeros = unpack(v)
     num, den = _shaped_tf(g, k, poles, zeros)
-    emax = ncfmargin(_as_ss(ct.tf(num, den)))
+    emax = ncfmargin(ct.tf(num, den))  # (converted there: controllers.minreal.to_ss)
     spread = float(np.min(np.abs(_resp(num, den, lo_w))) / np.max(np.abs(_resp(num, den, hi_w))))
     return WeightSearch(objective=objective, k=k, poles=poles, zeros=zeros,
                         spread_db=20 * math.log10(spread), emax=emax, eps=emax / FACTOR,
