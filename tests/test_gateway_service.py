@@ -4,7 +4,9 @@ retries, message intervals), TIMESYNC, SYSTEM_TIME, STATUSTEXT pacing, SYS_STATU
 
 from __future__ import annotations
 
+import socket
 import struct
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -15,7 +17,7 @@ from pymavlink.dialects.v20 import common as mav
 from firmware_sim.eeprom import PTYPE_INT32, ParamDef, ParamStore
 from firmware_sim.runner import make_node
 from gateway.ftp import OP_ACK, OP_BURST_READ, OP_NAK, OP_OPEN_RO, OP_TERMINATE, pack_params
-from gateway.testing import GatewayRig
+from gateway.testing import GatewayRig, encoder, free_udp_port, pack
 from hil.bus.connection import open_bus
 from hil.rig.gcs import GroundStation
 from rigs.os4.motor_module import MotorModule
@@ -356,3 +358,44 @@ def test_ftp_server_read_eof_reset_and_eviction() -> None:
     assert req(7, OP_RESET)[0][0][2] == OP_ACK and not srv.sessions
     assert req(8, 99)[0][1] == bytes([7])  # unknown opcode
     assert srv.handle(b"\x01") == []  # short payload: ignored
+
+
+def test_set_param_against_a_vehicle_that_ignores_timesync() -> None:
+    """A vehicle that answers PARAM_SET but never TIMESYNC: set_param still returns the value
+    it reported (after the sync's timeout), and sync() says it got no answer."""
+    port = free_udp_port()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    sock.settimeout(0.2)
+    stop = threading.Event()
+    seen: list[str] = []
+
+    def vehicle() -> None:
+        enc, parser = encoder(1, 1), mav.MAVLink(None)
+        parser.robust_parsing = True
+        while not stop.is_set():
+            try:
+                data, addr = sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            for m in parser.parse_buffer(data) or []:
+                seen.append(m.get_type())
+                if m.get_type() == "PARAM_SET":
+                    sock.sendto(pack(enc, enc.param_value_encode(
+                        m.param_id.encode(), m.param_value, mav.MAV_PARAM_TYPE_REAL32, 1, 0)),
+                        addr)
+
+    t = threading.Thread(target=vehicle, daemon=True)
+    t.start()
+    gcs = GroundStation(f"udpout:127.0.0.1:{port}", patience=0.3)
+    try:
+        t0 = time.monotonic()
+        assert gcs.set_param("X_GAIN", 2.5) == 2.5
+        assert 0.3 < time.monotonic() - t0 < 5.0  # waited for the sync (1.5 s × 0.3), then on
+        assert not gcs.sync(0.2)
+    finally:
+        gcs.close()
+        stop.set()
+        t.join(2.0)
+        sock.close()
+    assert "PARAM_SET" in seen and "TIMESYNC" in seen
