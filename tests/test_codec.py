@@ -98,7 +98,7 @@ def test_frame_format_must_match_the_dbc(msg: object) -> None:
 def test_enum_and_bool_values_take_the_bit_plan_and_decode_as_plain_ints() -> None:
     """Firmware and gateway pass IntEnums (AckResult, NodeCommand) and bools: they encode as
     their integers without cantools (whose first use loads it: ~50 ms in a node's first
-    CMD_ACK, measured 2026-12-17), and the frame read back holds plain ints."""
+    CMD_ACK, measured 2026-12-17 on the 2-vCPU EPYC), and the frame read back holds plain ints."""
     codec = Codec()
     ack = codec.encode("CMD_ACK", 3, command=NodeCommand.ARM, seq=7, result=AckResult.DENIED)
     cmd = codec.encode("NODE_CMD", 3, command=NodeCommand.DISARM, seq=True, arg=0)
