@@ -387,6 +387,9 @@ class MeshBus(can.BusABC):
         :raises can.CanOperationError: the bus is shut down, or a frame is invalid (FD frame
             on a non-FD bus, too many data bytes): then none is sent.
         """
+        if len(msgs) == 1:  # a one-frame stage (the motor plant's, every tick): as send
+            self.send(msgs[0])
+            return
         items = [self._item(msg) for msg in msgs]
         mm = self._mm
         if not items or mm is None:
