@@ -238,8 +238,11 @@ class NodeRunner:
 
     def flush(self) -> None:
         """Send the node's queued frames."""
-        tx = self.node.tx + self.node.tx_last
-        self.node.tx, self.node.tx_last = [], []
+        node = self.node
+        if not node.tx and not node.tx_last:
+            return  # the lockstep loop calls this after every frame, most of which send none
+        tx = node.tx + node.tx_last
+        node.tx, node.tx_last = [], []
         if len(tx) > 1 and self._send_many is not None:
             try:
                 self._send_many(tx)

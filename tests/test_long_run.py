@@ -10,6 +10,10 @@ import sys
 from pathlib import Path
 
 from hil.bus.mesh import MeshChannel
+from hil.bus.ordered import OrderedBus
+from hil.plants.base import PlantModel, SensorFrame
+from hil.plants.runner import LOCKSTEP_RECORD_ROWS, RECORD_BLOCK, PlantRunner
+from hil.protocol.codec import Frame
 
 HIL = [sys.executable, "-m", "hil.cli"]
 
@@ -157,3 +161,74 @@ def test_node_status_counters_wrap_modulo_2_16_and_the_totals_stay_true() -> Non
         seen.append(f["malformed"])
     assert seen[:4] == [65534, 65535, 0, 1]  # wraps, never sticks at 65535
     assert node.malformed == 140_000
+
+
+class _Counter(PlantModel):
+    """A plant with no actuators and a 3-column record (the step's count, two floats)."""
+
+    name = "counter"
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def actuator_keys(self) -> frozenset[tuple[str, int]]:
+        return frozenset()
+
+    def apply(self, frame: Frame) -> bool:
+        return False
+
+    def advance(self, dt_s: float) -> None:
+        self.n += 1
+
+    def sample(self, step: int) -> list[SensorFrame]:
+        return []
+
+    def truth(self) -> dict[str, float]:
+        return {"n": float(self.n), "half": self.n / 2, "third": self.n / 3}
+
+
+def _run_counter(tmp_path: Path, name: str, steps: int, lockstep: bool,
+                 max_mb: float) -> tuple[PlantRunner, Path]:
+    rec = tmp_path / name / "plant.csv"
+    rec.parent.mkdir()
+    runner = PlantRunner(_Counter(), OrderedBus().member(), 0.001, record=rec,
+                         record_max_mb=max_mb)
+    if lockstep:
+        runner.announce()
+    for _ in range(steps):
+        runner.step_lockstep()
+    return runner, rec
+
+
+def test_lockstep_holds_the_record_and_rotates_at_the_same_rows(tmp_path: Path) -> None:
+    """A lockstep plant writes its held rows when it closes (none inside the timeline, up to
+    LOCKSTEP_RECORD_ROWS), in the blocks real time writes, so both runs rotate at the same
+    row and leave the same two files."""
+    steps = LOCKSTEP_RECORD_ROWS + 2 * RECORD_BLOCK + 17
+    files = {}
+    for lockstep in (False, True):
+        runner, rec = _run_counter(tmp_path, f"lock{lockstep}", steps, lockstep, 0.15)
+        if lockstep:
+            # the first LOCKSTEP_RECORD_ROWS rows went out when the hold filled; the rest
+            # are held until close
+            assert len(runner._rows) == steps - LOCKSTEP_RECORD_ROWS
+        else:
+            assert len(runner._rows) == steps % RECORD_BLOCK
+        runner.close()
+        runner.close()  # idempotent
+        files[lockstep] = (rec.read_bytes(), rec.with_name("plant.csv.1").read_bytes())
+        assert runner.record_rotations >= 1
+    assert files[True] == files[False]
+    with (tmp_path / "lockTrue" / "plant.csv").open() as fh:
+        assert int(list(csv.reader(fh))[-1][0]) == steps - 1
+
+
+def test_a_short_lockstep_run_writes_its_rows_only_at_close(tmp_path: Path) -> None:
+    runner, rec = _run_counter(tmp_path, "short", 3 * RECORD_BLOCK, True, 0)
+    assert len(runner._rows) == 3 * RECORD_BLOCK  # held: none written inside the timeline
+    runner.close()
+    with rec.open() as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["step", "t", "n", "half", "third"]
+    assert [r[0] for r in rows[1:]] == [str(k) for k in range(3 * RECORD_BLOCK)]
+    assert rows[-1][2:] == [repr(2999.0), repr(2999 / 2), repr(2999 / 3)]

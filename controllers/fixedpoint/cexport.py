@@ -27,12 +27,15 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil.errors import ParameterError
 
-from .pid import FixedPID
-from .program import IntProgram
-from .realizations import LinearRealization
+from .intprogram import IntProgram
+
+if TYPE_CHECKING:  # imported when exporting them: the program path imports no numpy
+    from .pid import FixedPID
+    from .realizations import LinearRealization
 
 __all__ = ["CSource", "export_c", "export_program_c", "write_c"]
 
@@ -355,6 +358,9 @@ def export_c(realization: LinearRealization | FixedPID, name: str) -> CSource:
 
     :raises ParameterError: ``name`` is not a C identifier, or words exceed 32-bit I/O.
     """
+    from .pid import FixedPID
+    from .realizations import LinearRealization
+
     if not _NAME_RE.match(name):
         raise ParameterError(f"name must be a C identifier (<= 41 chars), got {name!r}")
     if isinstance(realization, FixedPID):

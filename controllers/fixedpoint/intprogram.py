@@ -28,6 +28,7 @@ from .qformat import (
 
 if TYPE_CHECKING:
     from .linear import LinearModel
+    from .native import ProgramKernel
     from .qformat import IntArray
 
 __all__ = ["IntProgram", "IntStatement", "IntTerm", "ProgramRunner"]
@@ -195,25 +196,46 @@ class ProgramRunner:
     Satisfies :class:`controllers.fixedpoint.protocols.MimoController`.
     """
 
-    __slots__ = ("_code", "_n_in", "_out", "_regs", "kind", "program")
+    __slots__ = ("_code", "_detached", "_kernel", "_n_in", "_out", "_regs", "kind",
+                 "program")
 
-    def __init__(self, program: IntProgram, kind: str = "program") -> None:
+    def __init__(self, program: IntProgram, kind: str = "program", *,
+                 kernel: ProgramKernel | None = None) -> None:
         self.program = program
         self.kind = kind
         self._code = program.compiled()
         self._regs = [0] * len(program.names)
         self._n_in = program.n_in
         self._out = program.outputs
+        #: the program's generated C, compiled (:func:`controllers.fixedpoint.native.runner`
+        #: gives it; the same bits); None: this Python executor runs every tick
+        self._kernel = kernel
+        #: the states are in :attr:`_regs`, out of the kernel's formats (see step_vec)
+        self._detached = False
 
     def reset(self) -> None:
         """Zero every register (inputs, states, nodes)."""
         self._regs = [0] * len(self.program.names)
+        self._detached = False
+        if self._kernel is not None:
+            self._kernel.reset()
 
     def step_vec(self, u: Sequence[int]) -> list[int]:
         """One sample: raw inputs in (their Q formats), raw outputs out."""
+        kernel = self._kernel
         regs = self._regs
-        regs[: self._n_in] = list(u)
+        n_in = self._n_in
+        ns = self.program.n_states
+        if kernel is not None and not self._detached:
+            y = kernel.step_vec(u)
+            if y is not None:
+                return y
+            # an input outside its format: this executor, on the kernel's states
+            regs[n_in:n_in + ns] = kernel.states()
+        regs[:n_in] = list(u)
         self.program.step_regs(regs, self._code)
+        if kernel is not None:  # back to the kernel once its words can hold every state
+            self._detached = not kernel.set_states(regs[n_in:n_in + ns])
         return [regs[o] for o in self._out]
 
     def step(self, x: int) -> int:

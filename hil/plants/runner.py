@@ -65,6 +65,12 @@ class SimState:
 
 FREE_RUN = 0xFFFFFFFF
 RECORD_BLOCK = 1000  # plant.csv rows written per block
+#: Lockstep: rows held in memory before they are written (a multiple of RECORD_BLOCK, written
+#: block by block, so the record rotates at the same rows as in real time). The CSV text of a
+#: row costs 5-17 µs (6-22 columns), and a lockstep step waits for the plant: held, the text is
+#: written when the run ends (or this many rows are held: ~10 MB for 17 columns), not inside
+#: the timeline. A plant killed by SIGKILL loses at most this many rows.
+LOCKSTEP_RECORD_ROWS = 16 * RECORD_BLOCK
 #: Default bound of the record file, MB (10^6 bytes): ``$HIL_PLANT_CSV_MAX_MB``, else 256. A
 #: 1 kHz ``hil up`` writes ~113 MB/h; at the bound the file is rotated to ``<name>.1`` (the
 #: previous ``.1`` is dropped) and a fresh file with the header starts, so the record takes at
@@ -147,6 +153,9 @@ class PlantRunner:
         self._writer: Any = None  # a csv.writer
         self._fields: list[str] = []
         self._rows: list[list[Any]] = []
+        #: rows held before they are written: RECORD_BLOCK, LOCKSTEP_RECORD_ROWS once the
+        #: plant runs in lockstep (:meth:`announce`)
+        self.record_hold = RECORD_BLOCK
         self._ctl_id = self.codec.frame_id("SIM_CONTROL", 0)
         names = {name for name, _ in model.actuator_keys()} | set(model.barrier_frames())
         self._masks = {name: self.codec.seq_mask(name) for name in names}
@@ -257,19 +266,23 @@ class PlantRunner:
             self._fields = list(truth)
             self._writer.writerow(["step", "t", *self._fields])
         # rows go out in blocks: one csv call per RECORD_BLOCK steps (a lockstep step is
-        # ~100 µs, and a DictWriter row cost ~6 µs of it)
+        # ~100 µs, and a DictWriter row cost ~6 µs of it), held longer in lockstep
         self._rows.append([self.step, round(self.step * self.period_s, 9),
                            *map(truth.__getitem__, self._fields)])
-        if len(self._rows) >= RECORD_BLOCK:
+        if len(self._rows) >= self.record_hold:
             self._flush_rows()
 
     def _flush_rows(self) -> None:
-        if self._writer is not None and self._rows:
-            self._writer.writerows(self._rows)
+        """Write the held rows, RECORD_BLOCK at a time, rotating the record at its bound."""
+        rows = self._rows
+        self._rows = []
+        for k in range(0, len(rows), RECORD_BLOCK):
+            if self._writer is None:
+                break
+            self._writer.writerows(rows[k:k + RECORD_BLOCK])
             f = self._record_file
             if self.record_max_bytes and f is not None and f.tell() >= self.record_max_bytes:
                 self._rotate_record()
-        self._rows = []
 
     def _rotate_record(self) -> None:
         """``record`` → ``record.1`` (replacing it); a new ``record`` starts with the header."""
@@ -336,7 +349,9 @@ class PlantRunner:
             self._send_status(SimState.PAUSED)
 
     def announce(self) -> None:
-        """Lockstep: send ``SIM_STATUS(paused)`` now (what :meth:`run_lockstep` does first)."""
+        """Lockstep: send ``SIM_STATUS(paused)`` now (what :meth:`run_lockstep` does first),
+        and hold the record's rows until the run ends (:data:`LOCKSTEP_RECORD_ROWS`)."""
+        self.record_hold = LOCKSTEP_RECORD_ROWS
         self._send_status(SimState.PAUSED)
 
     def take_commands(self) -> None:

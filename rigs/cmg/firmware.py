@@ -62,7 +62,7 @@ from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any
 
 from controllers.cache import cached_design
-from controllers.fixedpoint.intprogram import ProgramRunner
+from controllers.fixedpoint.native import runner
 from controllers.fixedpoint.program_io import program_from_dict
 from controllers.pid import IntPID, PIDGains
 from firmware_sim.eeprom import (
@@ -345,7 +345,8 @@ class CMGController(McuNode):
                                            per_tx_frame=60, mul16=4, alu32=1))
         super().__init__(node_id, params, period_s, **kw)
         payload = controller_payload()
-        self.fixed = ProgramRunner(program_from_dict(payload["program"]), payload["kind"])
+        # the program runs as its generated C where that builds (the same bits)
+        self.fixed = runner(program_from_dict(payload["program"]), payload["kind"])
         self.floating: FloatStateSpace | None = None
         self.hinf: Any = self.fixed
         self.mode = CMGMode.IDLE

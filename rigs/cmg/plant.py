@@ -36,19 +36,26 @@ Friction (off by default, as the paper's model): per axis ``b_i·ω_i + c_i·tan
 viscous term plus a Coulomb term regularized over the velocity scale ``v_s`` (a true sign()
 chatters under fixed-step RK4; the tanh keeps the ODE smooth). RK4 stays stable while
 ``dt/substeps < 2.7·M_ii·v_s/c_i`` roughly.
+
+Native step: :meth:`CMGPlant.step` runs ``plant_kernel.c`` (the same RK4 and right-hand side
+in C, operation for operation: :mod:`hil.native`) when it builds on this machine, else
+the Python below; both give the same state to the last bit (``tests/test_native_kernels.py``).
+One step of 2 sub-steps: 28 µs in Python, 4 µs through the kernel (2-vCPU EPYC, 2026-12-18).
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from hil.errors import ConfigError
+from hil.native import void_function
 from rigs.cmg.params import DAC_MAX_COUNTS, RPM, TS, CMGParams
 from rigs.cmg.params import finite_value as _finite
 
@@ -205,6 +212,9 @@ class CMGPlant:
     ----------
     params : CMGParams, optional
         Inertias and sensor/actuator gains (the paper's by default).
+    native : bool, optional
+        Step through the C kernel when it builds (default True; False: always the Python
+        step, which gives the same bits).
     friction : CMGFriction, optional
         Friction model; ``None`` (default) means frictionless, as the paper's model.
     dac : DACModel, optional
@@ -220,6 +230,7 @@ class CMGPlant:
         friction: CMGFriction | None = None,
         dac: DACModel | None = None,
         state: Sequence[float] | None = None,
+        native: bool = True,
     ) -> None:
         self.params = CMGParams() if params is None else params
         self.dac = DACModel(self.params.k_u3, self.params.k_u4) if dac is None else dac
@@ -237,6 +248,15 @@ class CMGPlant:
         self._x = [0.0] * 8
         self.time = 0.0
         """Simulated time in s (advanced by :meth:`step`)."""
+        self._kernel = void_function("rigs.cmg", "plant_kernel.c", "cmg_rk4") if native else None
+        if self._kernel is not None:
+            fr_ = self._friction
+            self._kx: Any = (ctypes.c_double * 8)()  # Any: its slices are floats
+            self._ku = (ctypes.c_double * 4)()
+            self._kk = (ctypes.c_double * 7)(self._a, self._b, self._kab, self._kcid,
+                                             self._jbcd, self._icd, self._jd)
+            self._kfr = None if fr_ is None else (ctypes.c_double * 9)(
+                *fr_.viscous, *fr_.coulomb, fr_.coulomb_velocity)
         if state is not None:
             self.set_state(state)
 
@@ -245,6 +265,12 @@ class CMGPlant:
     def state(self) -> FloatArray:
         """A copy of the state [θ1 θ2 θ3 θ4 ω1 ω2 ω3 ω4] (rad, rad/s)."""
         return np.array(self._x, dtype=float)
+
+    @property
+    def state_values(self) -> tuple[float, ...]:
+        """The state as a tuple of floats (:attr:`state` without the array: for per-step
+        readers such as the plant's recorded row)."""
+        return tuple(self._x)
 
     def set_state(self, state: Sequence[float]) -> None:
         """Set the state [θ1..θ4 (rad), ω1..ω4 (rad/s)]; braked gimbals keep ω = 0."""
@@ -396,6 +422,16 @@ class CMGPlant:
         if not (math.isfinite(h) and h > 0.0) or substeps < 1:
             raise ConfigError(f"CMGPlant.step: need finite dt > 0 and substeps >= 1, got "
                               f"dt={dt!r}, substeps={substeps!r}")
+        kern = self._kernel
+        if kern is not None:
+            x, ku, b = self._kx, self._ku, self._brakes
+            x[:] = self._x
+            ku[0], ku[1], ku[2], ku[3] = t1, t2, t3, t4
+            kern(x, self._kk, ku, ctypes.c_double(h), substeps,
+                 (1 if b[0] else 0) | (2 if b[1] else 0) | (4 if b[2] else 0), self._kfr)
+            self._x = x[:]
+            self.time += float(dt)
+            return
         h /= substeps
         acc = self._accel
         q1, q2, q3, q4, w1, w2, w3, w4 = self._x

@@ -83,6 +83,8 @@ class CMGBusPlant(PlantModel):
         rad/s) or None (frictionless, as the paper's model).
     :param params: overrides of :class:`rigs.cmg.plant.CMGParams` fields.
     :param state: initial state [θ1..θ4 (rad), ω1..ω4 (rad/s)].
+    :param native: step through the C kernel when it builds (default; False: always the
+        Python step, which gives the same bits).
     """
 
     name = "cmg_ecp750"
@@ -96,6 +98,7 @@ class CMGBusPlant(PlantModel):
         friction: Mapping[str, Any] | None = None,
         params: Mapping[str, float] | None = None,
         state: Sequence[float] | None = None,
+        native: bool = True,
     ) -> None:
         if not 1 <= node <= 15:
             raise ConfigError(f"cmg_ecp750: node must be 1..15, got {node}")
@@ -113,7 +116,7 @@ class CMGBusPlant(PlantModel):
             raise ConfigError(f"cmg_ecp750: {exc}") from exc
         self.node = node
         self.substeps = substeps
-        self.plant = CMGPlant(p, friction=fr, state=state)
+        self.plant = CMGPlant(p, friction=fr, state=state, native=native)
         self.disturbances = tuple(Disturbance.from_dict(d) for d in (disturbance or ()))
         self.dac3 = 0
         self.dac4 = 0
@@ -181,11 +184,10 @@ class CMGBusPlant(PlantModel):
         ]
 
     def truth(self) -> dict[str, float]:
-        x = self.plant.state
+        x = self.plant.state_values
         return {
-            "theta1": float(x[0]), "theta2": float(x[1]), "theta3": float(x[2]),
-            "theta4": float(x[3]), "omega1": float(x[4]), "omega2": float(x[5]),
-            "omega3": float(x[6]), "omega4": float(x[7]),
+            "theta1": x[0], "theta2": x[1], "theta3": x[2], "theta4": x[3],
+            "omega1": x[4], "omega2": x[5], "omega3": x[6], "omega4": x[7],
             "dac3": float(self.dac3), "dac4": float(self.dac4),
             "T3": self.torques[0], "T4": self.torques[1],
             "T1": self.dist[0], "T2": self.dist[1],

@@ -36,6 +36,7 @@ calibrates and the rotors spin up), then released.
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -44,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from hil.errors import ConfigError
+from hil.native import void_function
 from hil.plants.base import PlantModel, SensorFrame, check_substeps
 from hil.protocol.codec import Frame
 from rigs.os4.motor import TWO_PI, MotorParams, motor_derivative
@@ -192,6 +194,8 @@ class OS4BenchPlant(PlantModel):
     :param omega0: initial motor speed, rad/s (all four).
     :param airframe: :class:`OS4Params` fields.
     :param motor: :class:`~rigs.os4.motor.MotorParams` fields.
+    :param native: step through the C kernel when it builds (default; False: always the
+        Python step, which gives the same bits).
     """
 
     name = "os4_bench"
@@ -214,6 +218,7 @@ class OS4BenchPlant(PlantModel):
         airframe: Mapping[str, float] | None = None,
         motor: Mapping[str, float] | None = None,
         imu: Mapping[str, Any] | None = None,
+        native: bool = True,
     ) -> None:
         try:
             self.ap = OS4Params(**dict(airframe or {}))
@@ -246,6 +251,15 @@ class OS4BenchPlant(PlantModel):
         self.t = 0.0
         self._rng = np.random.default_rng(seed)
         self._last_count = [0] * 4
+        self._kernel = void_function("rigs.os4", "plant_kernel.c", "os4_rk4") if native else None
+        if self._kernel is not None:
+            ap, mp = self.ap, self.mp
+            self._kx: Any = (ctypes.c_double * 14)()  # Any: its slices are floats
+            self._kv = (ctypes.c_double * 4)()
+            self._kc = (ctypes.c_double * 15)(
+                mp.r, mp.b, mp.d, mp.tau, mp.load_coeff, ap.Ix, ap.Iy, ap.Iz, ap.Iy - ap.Iz,
+                ap.Iz - ap.Ix, ap.Ix - ap.Iy, mp.J_r / ap.Ix, mp.J_r / ap.Iy, ap.l / ap.Ix,
+                ap.l / ap.Iy)
 
     # --- actuators ------------------------------------------------------------------------
     def actuator_keys(self) -> frozenset[tuple[str, int]]:
@@ -298,14 +312,32 @@ class OS4BenchPlant(PlantModel):
         bit for bit the same (``tests/test_os4_plant.py`` compares both). Left out are only
         the stage states of φ θ ψ and θ_m, which no derivative reads. The calls and lists it
         saves were a third, then a tenth, of an in-process OS4 step.
+
+        When ``plant_kernel.c`` builds (:mod:`hil.native`), the same loop runs there,
+        operation for operation (the same bits; ``tests/test_native_kernels.py``): 39 µs in
+        Python, 6 µs through the kernel per 4 sub-steps (2-vCPU EPYC, 2026-12-18).
         """
         ap, mp = self.ap, self.mp
         volts = [mp.v_bat * d / mp.pwm_max for d in self.duty]
         held = self.t < self.hold_s - 1e-12
-        h = dt_s / self.substeps
         r, b, dd, tau, lc = mp.r, mp.b, mp.d, mp.tau, mp.load_coeff
         km_tau = mp.k_m * tau
         v1, v2, v3, v4 = (v / km_tau for v in volts)  # motor_derivative's u / (k_m·τ)
+        kern = self._kernel
+        if kern is not None:
+            x, kv = self._kx, self._kv
+            x[0:3] = self.eta
+            x[3:6] = self.eta_dot
+            x[6:10] = self.omega_m
+            x[10:14] = self.theta_m
+            kv[0], kv[1], kv[2], kv[3] = v1, v2, v3, v4
+            kern(x, self._kc, kv, ctypes.c_double(dt_s), self.substeps, 1 if held else 0)
+            out = x[:]
+            self.eta, self.eta_dot = out[0:3], out[3:6]
+            self.omega_m, self.theta_m = out[6:10], out[10:14]
+            self.t += dt_s
+            return
+        h = dt_s / self.substeps
         ix, iy, iz = ap.Ix, ap.Iy, ap.Iz
         cx, cy, cz = ap.Iy - ap.Iz, ap.Iz - ap.Ix, ap.Ix - ap.Iy
         gx, gy = mp.J_r / ap.Ix, mp.J_r / ap.Iy

@@ -33,7 +33,7 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from controllers.fixedpoint.intprogram import ProgramRunner
+from controllers.fixedpoint.native import runner
 from controllers.fixedpoint.program_io import program_from_dict
 from firmware_sim.eeprom import PTYPE_INT16, PTYPE_UINT8, PTYPE_UINT16, ParamDef, ParamStore
 from firmware_sim.node import AckResult, CycleModel, McuNode, NodeState
@@ -124,8 +124,9 @@ class BalanceController(McuNode):
                                            per_tx_frame=60, mul16=4, alu32=1))
         super().__init__(node_id, params, period_s, **kw)
         payload = controller_payload()
-        self.fixed = [ProgramRunner(program_from_dict(payload[law]["program"]),
-                                    payload[law]["kind"]) for law in LAWS]
+        # each program runs as its generated C where that builds (the same bits)
+        self.fixed = [runner(program_from_dict(payload[law]["program"]), payload[law]["kind"])
+                      for law in LAWS]
         self._kd = [payload[law]["kd"] for law in LAWS]
         self._floats: list[FloatStateSpace] | None = None
         # multiply-accumulates per tick of both programs: (n + 1)² for an n-state SISO law
