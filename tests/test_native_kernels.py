@@ -184,6 +184,31 @@ def test_a_failing_build_is_a_warning_and_the_python_step(
 
 
 @needs_cc
+def test_an_unwritable_cache_is_a_warning_and_the_python_step(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        caplog: pytest.LogCaptureFixture) -> None:
+    """A cache folder that cannot be made (its parent is a file: root ignores permission
+    bits, not that) leaves the plant on its Python step, with the same numbers."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("HILGATE_NATIVE_CACHE", str(blocker / "native"))
+    native.load_kernel.cache_clear()
+    native.load_c.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING, logger="hil.native"):
+            c = CMGPlant(state=[0.0] * 7 + [40.0])
+        assert c._kernel is None
+        assert any("build failed" in r.getMessage() for r in caplog.records)
+        py = CMGPlant(state=[0.0] * 7 + [40.0], native=False)
+        for p in (c, py):
+            p.step((0.0, 0.0, 0.01, 0.1), 0.00442, substeps=2)
+        assert _hex(c.state_values) == _hex(py.state_values)
+    finally:
+        native.load_kernel.cache_clear()
+        native.load_c.cache_clear()
+
+
+@needs_cc
 def test_a_fresh_process_builds_once_and_others_reuse(kernel_cache: Path) -> None:
     """Two processes started together on an empty cache both get a working kernel (atomic
     writes: neither loads half a library), and one library is left."""
