@@ -74,10 +74,7 @@ def _cmg_program(native: bool) -> Made:
                     (i * 7) % 401 - 200])
 
     def state() -> list[str]:
-        n_in, ns = r.program.n_in, r.program.n_states
-        kern = r._kernel
-        vals = r._regs[n_in:n_in + ns] if kern is None or r._detached else kern.states()
-        return [str(v) for v in vals]
+        return [str(v) for v in r.states()]
 
     return step, state, r._kernel is not None
 

@@ -4,7 +4,9 @@
 target (``os.replace``), so a reader sees the old document or the new one, never half of one.
 A writer killed between the two leaves its temporary file; each write removes the ones older
 than ``stale_s`` (a live writer's is younger). Used by the design cache
-(:mod:`controllers.cache`) and the protocol summary cache (:mod:`hil.protocol.summary`).
+(:mod:`controllers.cache`), the protocol summary cache (:mod:`hil.protocol.summary`) and the
+kernel cache's side files (:mod:`hil.native`, whose libraries' temporary files are named to
+match and are swept with them).
 """
 
 from __future__ import annotations

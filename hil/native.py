@@ -18,14 +18,16 @@ a shared library in the kernel cache and loads it. Nothing is trusted that was n
 entry is named by a hash of the files' names and texts, the flags, the compiler (its path, size
 and modification time) and the platform, and carries the SHA-256 of its library in a side
 file; a library whose bytes do not match, or that does not load or lacks the symbol, is
-rebuilt. Writes are atomic (temporary file, then rename), so concurrent builds are safe.
+rebuilt. Writes are atomic (temporary file, then rename), so concurrent builds are safe; a
+killed builder's temporary files are removed by a later build once an hour old
+(:func:`hil.jsonfile.write_json_atomic`).
 Location: ``$HILGATE_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/hilgate/native``, else
 ``~/.cache/hilgate/native``. ``HILGATE_NATIVE=off`` never loads a kernel (the Python step
 runs). No compiler, a failed build or an unwritable folder: one warning in the log, and the
 Python step runs.
 
-The first build takes about 0.1–0.3 s (gcc 12, 2-vCPU EPYC); later processes load the cached
-library in about 1 ms.
+The first build takes about 0.07–0.17 s per kernel (gcc 12, 2-vCPU AMD EPYC, 2026-12-18);
+later processes load the cached library in about 1 ms.
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ import tempfile
 from functools import cache
 from pathlib import Path
 from typing import Any
+
+from hil.jsonfile import write_json_atomic
 
 __all__ = ["CFLAGS", "KERNEL_FORMAT", "cache_dir", "kernel_key", "load_c", "load_kernel",
            "void_function"]
@@ -139,15 +143,10 @@ def _build(files: tuple[tuple[str, str], ...], main: str, cc: str, folder: Path,
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    fd, mtmp = tempfile.mkstemp(dir=folder, prefix=f".{meta_path.stem}.", suffix=".json.tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump({"key": key, "sha256": digest, "source": main,
-                       "cflags": list(CFLAGS)}, f)
-        os.replace(mtmp, meta_path)
-    except BaseException:
-        Path(mtmp).unlink(missing_ok=True)
-        raise
+    # the side file last, by the cache's one atomic JSON write; it also removes the temporary
+    # files (``.*.tmp``, the library's too) that a killed builder left an hour ago or more
+    write_json_atomic(meta_path, {"key": key, "sha256": digest, "source": main,
+                                  "cflags": list(CFLAGS)})
 
 
 @cache

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import random
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -181,6 +183,33 @@ def test_a_failing_build_is_a_warning_and_the_python_step(
         assert native.load_kernel("rigs.cmg", "plant_kernel.c", "cmg_rk4") is None
     assert any("badcc: internal error" in r.getMessage() for r in caplog.records)
     assert not list(kernel_cache.glob("*.so")) and not list(kernel_cache.glob(".*"))
+
+
+def test_an_unreadable_source_or_a_missing_symbol_is_a_warning_and_none(
+        kernel_cache: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A kernel file the package does not ship, or a library without the function asked for:
+    None (the caller's Python step) and one warning each."""
+    with caplog.at_level(logging.WARNING, logger="hil.native"):
+        assert native.load_kernel("rigs.cmg", "no_such_kernel.c", "cmg_rk4") is None
+        assert any("cannot read its source" in r.getMessage() for r in caplog.records)
+        if HAVE_CC:
+            assert native.load_kernel("rigs.cmg", "plant_kernel.c", "no_such_fn") is None
+            assert any("does not load" in r.getMessage() for r in caplog.records)
+
+
+@needs_cc
+def test_a_killed_builders_old_temporary_files_are_swept(kernel_cache: Path) -> None:
+    """A library temporary file an hour old (a builder killed mid-compile) is removed by the
+    next build; a young one (a live builder's) is kept."""
+    kernel_cache.mkdir(parents=True)
+    old = kernel_cache / ".rigs_cmg_plant_kernel-dead.abc123.so.tmp"
+    young = kernel_cache / ".rigs_cmg_plant_kernel-live.def456.so.tmp"
+    for f in (old, young):
+        f.write_bytes(b"partial")
+    two_hours_ago = time.time() - 7200
+    os.utime(old, (two_hours_ago, two_hours_ago))
+    assert native.load_kernel("rigs.cmg", "plant_kernel.c", "cmg_rk4") is not None
+    assert not old.exists() and young.exists()
 
 
 @needs_cc

@@ -238,6 +238,13 @@ class ProgramRunner:
             self._detached = not kernel.set_states(regs[n_in:n_in + ns])
         return [regs[o] for o in self._out]
 
+    def states(self) -> list[int]:
+        """The state registers, raw (wherever they are held: the kernel or this executor)."""
+        n_in, ns = self._n_in, self.program.n_states
+        if self._kernel is not None and not self._detached:
+            return self._kernel.states()
+        return self._regs[n_in:n_in + ns]
+
     def step(self, x: int) -> int:
         """One sample of a single-input single-output program."""
         return self.step_vec([x])[0]

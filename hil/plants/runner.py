@@ -67,9 +67,10 @@ FREE_RUN = 0xFFFFFFFF
 RECORD_BLOCK = 1000  # plant.csv rows written per block
 #: Lockstep: rows held in memory before they are written (a multiple of RECORD_BLOCK, written
 #: block by block, so the record rotates at the same rows as in real time). The CSV text of a
-#: row costs 5-17 µs (6-22 columns), and a lockstep step waits for the plant: held, the text is
-#: written when the run ends (or this many rows are held: ~10 MB for 17 columns), not inside
-#: the timeline. A plant killed by SIGKILL loses at most this many rows.
+#: row costs 5-17 µs (6-22 columns; 2-vCPU AMD EPYC, 2026-12-18), and a lockstep step waits
+#: for the plant: held, the text is written when the run ends (or this many rows are held:
+#: ~10 MB for 17 columns), not inside the timeline. A plant killed by SIGKILL loses at most
+#: this many rows.
 LOCKSTEP_RECORD_ROWS = 16 * RECORD_BLOCK
 #: Default bound of the record file, MB (10^6 bytes): ``$HIL_PLANT_CSV_MAX_MB``, else 256. A
 #: 1 kHz ``hil up`` writes ~113 MB/h; at the bound the file is rotated to ``<name>.1`` (the
@@ -274,11 +275,10 @@ class PlantRunner:
 
     def _flush_rows(self) -> None:
         """Write the held rows, RECORD_BLOCK at a time, rotating the record at its bound."""
-        rows = self._rows
-        self._rows = []
+        rows, self._rows = self._rows, []
+        if self._writer is None:
+            return
         for k in range(0, len(rows), RECORD_BLOCK):
-            if self._writer is None:
-                break
             self._writer.writerows(rows[k:k + RECORD_BLOCK])
             f = self._record_file
             if self.record_max_bytes and f is not None and f.tell() >= self.record_max_bytes:

@@ -251,15 +251,17 @@ class OS4BenchPlant(PlantModel):
         self.t = 0.0
         self._rng = np.random.default_rng(seed)
         self._last_count = [0] * 4
+        ap, mp = self.ap, self.mp
+        #: what :meth:`advance` hoists out of its loop (SI units), in ``plant_kernel.c``'s order:
+        #: r b d τ load_coeff, Ix Iy Iz, Iy−Iz Iz−Ix Ix−Iy, J_r/Ix J_r/Iy, l/Ix l/Iy
+        self._consts = (mp.r, mp.b, mp.d, mp.tau, mp.load_coeff, ap.Ix, ap.Iy, ap.Iz,
+                        ap.Iy - ap.Iz, ap.Iz - ap.Ix, ap.Ix - ap.Iy, mp.J_r / ap.Ix,
+                        mp.J_r / ap.Iy, ap.l / ap.Ix, ap.l / ap.Iy)
         self._kernel = void_function("rigs.os4", "plant_kernel.c", "os4_rk4") if native else None
         if self._kernel is not None:
-            ap, mp = self.ap, self.mp
             self._kx: Any = (ctypes.c_double * 14)()  # Any: its slices are floats
             self._kv = (ctypes.c_double * 4)()
-            self._kc = (ctypes.c_double * 15)(
-                mp.r, mp.b, mp.d, mp.tau, mp.load_coeff, ap.Ix, ap.Iy, ap.Iz, ap.Iy - ap.Iz,
-                ap.Iz - ap.Ix, ap.Ix - ap.Iy, mp.J_r / ap.Ix, mp.J_r / ap.Iy, ap.l / ap.Ix,
-                ap.l / ap.Iy)
+            self._kc = (ctypes.c_double * 15)(*self._consts)
 
     # --- actuators ------------------------------------------------------------------------
     def actuator_keys(self) -> frozenset[tuple[str, int]]:
@@ -317,10 +319,10 @@ class OS4BenchPlant(PlantModel):
         operation for operation (the same bits; ``tests/test_native_kernels.py``): 39 µs in
         Python, 6 µs through the kernel per 4 sub-steps (2-vCPU EPYC, 2026-12-18).
         """
-        ap, mp = self.ap, self.mp
+        mp = self.mp
         volts = [mp.v_bat * d / mp.pwm_max for d in self.duty]
         held = self.t < self.hold_s - 1e-12
-        r, b, dd, tau, lc = mp.r, mp.b, mp.d, mp.tau, mp.load_coeff
+        r, b, dd, tau, lc, ix, iy, iz, cx, cy, cz, gx, gy, lx, ly = self._consts
         km_tau = mp.k_m * tau
         v1, v2, v3, v4 = (v / km_tau for v in volts)  # motor_derivative's u / (k_m·τ)
         kern = self._kernel
@@ -338,10 +340,6 @@ class OS4BenchPlant(PlantModel):
             self.t += dt_s
             return
         h = dt_s / self.substeps
-        ix, iy, iz = ap.Ix, ap.Iy, ap.Iz
-        cx, cy, cz = ap.Iy - ap.Iz, ap.Iz - ap.Ix, ap.Ix - ap.Iy
-        gx, gy = mp.J_r / ap.Ix, mp.J_r / ap.Iy
-        lx, ly = ap.l / ap.Ix, ap.l / ap.Iy
         fabs = abs
 
         def f(dphi: float, dth: float, dpsi: float, w1: float, w2: float, w3: float,
