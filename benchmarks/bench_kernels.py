@@ -1,9 +1,10 @@
 """Steps through the C kernels (:mod:`hil.native`) against the Python steps, in one run:
 µs per step for the CMG plant (``CMGBusPlant.advance``, 2 RK4 sub-steps, the scenario's
-4.42 ms), the OS4 bench (``OS4BenchPlant.advance``, 4 sub-steps of the 1 ms step) and the
-CMG's H∞ program (``ProgramRunner.step_vec``, 11 states, inputs inside their formats), each
-as the median of ``--repeat`` timed blocks of ``--steps`` steps, alternating the
-two. Each block also checks that both gave the same state, bit for bit (``same_state``).
+4.42 ms), the OS4 bench (``OS4BenchPlant.advance``, 4 sub-steps of the 1 ms step), one OS4
+propulsion group (``OS4MotorPlant.advance``, 4 sub-steps of 1 ms) and the CMG's H∞ program
+(``ProgramRunner.step_vec``, 11 states, inputs inside their formats), each as the median of
+``--repeat`` timed blocks of ``--steps`` steps, alternating the two. Each block also checks
+that both gave the same state, bit for bit (``same_state``).
 
 The JSON has the CPU model, the core count, the load average before and after, the UTC date,
 whether the kernels loaded, and every sample.
@@ -59,6 +60,21 @@ def _os4(native: bool) -> Made:
             p._kernel is not None)
 
 
+def _motor(native: bool) -> Made:
+    from rigs.os4.motor import OS4MotorPlant
+
+    p = OS4MotorPlant(substeps=4, omega0=300.0, native=native)
+    k = [0]
+
+    def step() -> None:
+        k[0] += 1
+        if k[0] % 100 == 0:  # a new duty every 100 steps, as speed steps come
+            p.duty = (k[0] * 37) % 1024
+        p.advance(0.001)
+
+    return step, lambda: [p.omega.hex(), p.theta.hex()], p._kernel is not None
+
+
 def _cmg_program(native: bool) -> Made:
     from controllers.fixedpoint.native import runner
     from controllers.fixedpoint.program_io import program_from_dict
@@ -79,7 +95,8 @@ def _cmg_program(native: bool) -> Made:
     return step, state, r._kernel is not None
 
 
-PLANTS = {"cmg_ecp750": _cmg, "os4_bench": _os4, "cmg_hinf_program": _cmg_program}
+PLANTS = {"cmg_ecp750": _cmg, "os4_bench": _os4, "os4_motor": _motor,
+          "cmg_hinf_program": _cmg_program}
 
 
 def bench(repeat: int, steps: int) -> dict[str, Any]:

@@ -45,6 +45,7 @@ __all__ = [
     "check_mavlink",
     "check_out_dir",
     "check_process_bus",
+    "file_arg",
     "gcs_master",
     "json_object",
     "parse_endpoint",
@@ -250,6 +251,19 @@ def check_out_dir(path: Path, *, option: str = "--out") -> None:
     with contextlib.suppress(OSError):
         if os.statvfs(probe).f_flag & os.ST_RDONLY:
             raise ConfigError(f"{head}: {probe} is on a read-only file system")
+
+
+def file_arg(path: Path | None, option: str) -> None:
+    """An output file's directory must exist (or be creatable) and the path not be a dir
+    (None: the option was not given).
+
+    :raises ConfigError: the path is a directory, or its directory cannot be made or written.
+    """
+    if path is None:
+        return
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a directory; give a file name")
+    check_out_dir(path.parent, option=f"{option} {path}: directory")
 
 
 class RunDir:

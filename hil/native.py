@@ -17,10 +17,11 @@ kernel changes its speed, never its numbers.
 a shared library in the kernel cache and loads it. Nothing is trusted that was not checked: an
 entry is named by a hash of the files' names and texts, the flags, the compiler (its path, size
 and modification time) and the platform, and carries the SHA-256 of its library in a side
-file; a library whose bytes do not match, or that does not load or lacks the symbol, is
-rebuilt. Writes are atomic (temporary file, then rename), so concurrent builds are safe; a
-killed builder's temporary files are removed by a later build once an hour old
-(:func:`hil.jsonfile.write_json_atomic`).
+file; a library whose bytes do not match, or that does not load, is rebuilt (one that is
+checked but lacks the function asked for is not: the same source would give it again; the
+caller's Python step runs, with a warning). Writes are atomic (temporary file, then rename),
+so concurrent builds are safe; a killed builder's temporary files are removed by a later
+build once an hour old (:func:`hil.jsonfile.write_json_atomic`).
 Location: ``$HILGATE_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/hilgate/native``, else
 ``~/.cache/hilgate/native``. ``HILGATE_NATIVE=off`` never loads a kernel (the Python step
 runs). No compiler, a failed build or an unwritable folder: one warning in the log, and the
@@ -104,17 +105,26 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _try_load(lib_path: Path, meta_path: Path, key: str, symbol: str) -> ctypes.CDLL | None:
-    """The cached library if its side file names this key and its bytes' SHA-256."""
+def _try_load(lib_path: Path, meta_path: Path, key: str) -> ctypes.CDLL | None:
+    """The cached library if its side file names this key and its bytes' SHA-256, and it
+    loads."""
     try:
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
         if meta.get("key") != key or meta.get("sha256") != _sha256(lib_path):
             return None
-        lib = ctypes.CDLL(str(lib_path))
-        getattr(lib, symbol)
+        return ctypes.CDLL(str(lib_path))
     except (OSError, ValueError, AttributeError, TypeError):
         return None
-    return lib
+
+
+def _with_symbol(lib: ctypes.CDLL, name: str, symbol: str) -> ctypes.CDLL | None:
+    """``lib`` if it exports ``symbol``; else None and a warning. A checked library without it
+    is not rebuilt: the same source gives the same library (a caller's mistake, not damage)."""
+    if hasattr(lib, symbol):
+        return lib
+    log.warning("native kernel %s: the library has no function %s: the Python step runs",
+                name, symbol)
+    return None
 
 
 def _build(files: tuple[tuple[str, str], ...], main: str, cc: str, folder: Path,
@@ -205,16 +215,17 @@ def load_c(name: str, files: tuple[tuple[str, str], ...], main: str,
     key = kernel_key(files, cc_id)
     stem = f"{name}-{key}"
     lib_path, meta_path = folder / f"{stem}.so", folder / f"{stem}.json"
-    lib = _try_load(lib_path, meta_path, key, symbol)
+    lib = _try_load(lib_path, meta_path, key)
     if lib is not None:
-        return lib
+        return _with_symbol(lib, name, symbol)
     try:
         _build(files, main, cc, folder, lib_path, meta_path, key)
     except (OSError, subprocess.SubprocessError) as exc:
         log.warning("native kernel %s: build failed (%s): the Python step runs", name, exc)
         return None
-    lib = _try_load(lib_path, meta_path, key, symbol)
+    lib = _try_load(lib_path, meta_path, key)
     if lib is None:
         log.warning("native kernel %s: the built library does not load: the Python step runs",
                     name)
-    return lib
+        return None
+    return _with_symbol(lib, name, symbol)

@@ -232,3 +232,22 @@ def test_gateway_reports_encoder_jumps() -> None:
                                            "enc_jumps": 2}))
     assert "2 encoder jump" in texts[-1]
     assert abs(ext.cmg[1].rpm - 400) < 1
+
+
+def test_hinf_tick_cycles_follow_the_programs_multiply_accumulates() -> None:
+    """An H∞ tick is costed by the terms the program runs (43 multiply-accumulates in the
+    shipped design, 4 × mul16 each, as the UGV controller costs its own), not a fixed
+    count; a speed-loop tick by its PID."""
+    from firmware_sim.node import NodeState
+
+    fw = node()
+    prog = fw.fixed.program
+    assert fw.macs == sum(len(st.terms) for st in prog.statements) == 43
+    fw.state = NodeState.ARMED
+    fw.auto = False
+    fw.mode = CMGMode.SPEED
+    c = fw.cycles
+    assert fw.control() == 3 * c.mul16 + 14 * c.alu32
+    fw._enter_hinf()
+    assert fw.mode == CMGMode.HINF
+    assert fw.control() == 43 * 4 * c.mul16 + 40 * c.alu32

@@ -107,6 +107,30 @@ def test_os4_kernel_steps_bit_for_bit_as_python(kernel_cache: Path) -> None:
 
 
 @needs_cc
+def test_motor_kernel_steps_bit_for_bit_as_python(kernel_cache: Path) -> None:
+    """One propulsion group, 1, 2, 4 and 7 sub-steps, two step sizes, random duties (and a
+    braking motor, duty 0 from speed): ω_m and θ_m are equal bit for bit after every step;
+    the kernel takes a replaced parameter set."""
+    from rigs.os4.motor import MotorParams, OS4MotorPlant
+
+    rng = random.Random(5)
+    for sub in (1, 2, 4, 7):
+        c, py = OS4MotorPlant(substeps=sub, omega0=300.0), \
+            OS4MotorPlant(substeps=sub, omega0=300.0, native=False)
+        assert c._kernel is not None and py._kernel is None
+        for i in range(3000):
+            if i % 40 == 0:
+                c.duty = py.duty = 0 if i % 400 == 0 else rng.randrange(c.p.pwm_max + 1)
+            if i == 1500:
+                c.p = py.p = MotorParams(R=0.9, d=1.1e-6)
+            dt = 0.001 if i % 3 else 0.0025
+            c.advance(dt)
+            py.advance(dt)
+            assert _hex([c.omega, c.theta]) == _hex([py.omega, py.theta]), (sub, i)
+        assert c.theta > 0
+
+
+@needs_cc
 def test_a_second_load_takes_the_cached_library(kernel_cache: Path) -> None:
     lib = native.load_kernel("rigs.cmg", "plant_kernel.c", "cmg_rk4")
     assert lib is not None
@@ -194,7 +218,18 @@ def test_an_unreadable_source_or_a_missing_symbol_is_a_warning_and_none(
         assert any("cannot read its source" in r.getMessage() for r in caplog.records)
         if HAVE_CC:
             assert native.load_kernel("rigs.cmg", "plant_kernel.c", "no_such_fn") is None
-            assert any("does not load" in r.getMessage() for r in caplog.records)
+            assert any("has no function no_such_fn" in r.getMessage()
+                       for r in caplog.records)
+            # the checked library is kept (the same source gives it again): not rebuilt by
+            # the next process asking, which gets the function it does export
+            libs = sorted(kernel_cache.glob("*.so"))
+            assert len(libs) == 1
+            mtime = libs[0].stat().st_mtime_ns
+            native.load_kernel.cache_clear()
+            native.load_c.cache_clear()
+            assert native.load_kernel("rigs.cmg", "plant_kernel.c", "no_such_fn") is None
+            assert native.load_kernel("rigs.cmg", "plant_kernel.c", "cmg_rk4") is not None
+            assert libs[0].stat().st_mtime_ns == mtime
 
 
 @needs_cc

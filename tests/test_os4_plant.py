@@ -6,7 +6,16 @@ import math
 
 import pytest
 
-from rigs.os4.plant import OS4BenchPlant, body_rates, euler_to_quat, rotation, rotor_inputs
+from rigs.os4.plant import (
+    GRAVITY_MG,
+    MAG_EARTH_MG,
+    OS4BenchPlant,
+    body_rates,
+    euler_to_quat,
+    rotation,
+    rotor_inputs,
+    to_body,
+)
 
 
 def _hover_plant(**kw: object) -> OS4BenchPlant:
@@ -66,6 +75,44 @@ def test_kinematics_consistent() -> None:
     r = rotation(*eta)
     assert r[2, 0] == pytest.approx(2 * (x * z - w * y))
     assert body_rates((0.0, 0.0, 0.0), (0.1, 0.2, 0.3)) == pytest.approx((0.1, 0.2, 0.3))
+
+
+def test_to_body_sums_the_rotation_in_a_fixed_order() -> None:
+    """The IMU's gravity and field in the body frame: Rᵀ·v with R's entries as
+    :func:`rotation` has them, each component summed left to right in doubles (bit for bit:
+    no BLAS in between, whose order and fused multiply-adds may vary by machine); equal to
+    the matrix product to rounding, and a rotation (lengths kept)."""
+    import random
+
+    import numpy as np
+
+    rnd = random.Random(7)
+    for _ in range(2000):
+        e = (rnd.uniform(-3.2, 3.2), rnd.uniform(-1.6, 1.6), rnd.uniform(-3.2, 3.2))
+        v = (rnd.uniform(-1e3, 1e3), rnd.uniform(-1e3, 1e3), rnd.uniform(-1e3, 1e3))
+        r = rotation(*e).tolist()
+        want = tuple((r[0][i] * v[0] + r[1][i] * v[1]) + r[2][i] * v[2] for i in range(3))
+        got = to_body(*e, v)
+        assert got == want
+        assert got == pytest.approx(tuple(np.asarray(rotation(*e)).T @ np.array(v)),
+                                    rel=1e-12, abs=1e-9)
+        assert math.hypot(*got) == pytest.approx(math.hypot(*v), rel=1e-12)
+    assert to_body(0.0, 0.0, 0.0, GRAVITY_MG) == (0.0, 0.0, 1000.0)
+    # rolled by +90°: the earth's z (up) lies along the body's +y
+    up = to_body(math.pi / 2, 0.0, 0.0, GRAVITY_MG)
+    assert up == pytest.approx((0.0, 1000.0, 0.0), abs=1e-9)
+
+
+def test_imu_frames_read_gravity_and_field_through_to_body() -> None:
+    """A noise-free IMU at a fixed attitude reports to_body of gravity and of the field,
+    rounded to counts (the bias of the IMU model added)."""
+    p = OS4BenchPlant(initial_angles=(0.2, -0.3, 0.7), hold_s=1.0, imu_noise=False)
+    acc, mag, _ = p.imu_frames(0)
+    f_b, m_b = to_body(0.2, -0.3, 0.7, GRAVITY_MG), to_body(0.2, -0.3, 0.7, MAG_EARTH_MG)
+    assert [acc.signals[k] for k in "xyz"] == [round(f_b[i] + p.imu.accel_bias[i])
+                                               for i in range(3)]
+    assert [mag.signals[k] for k in "xyz"] == [round(m_b[i] + p.imu.mag_bias[i])
+                                               for i in range(3)]
 
 
 def test_hold_keeps_the_joint_clamped() -> None:
@@ -151,3 +198,18 @@ def test_inlined_rk4_is_bit_identical_to_the_derivative() -> None:
         state_b = [*b.eta, *b.eta_dot, *b.omega_m, *b.theta_m, b.t]
         assert [v.hex() for v in state_a] == [v.hex() for v in state_b], k  # bit for bit
     assert a.t > a.hold_s and a.eta_dot != [0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("key", ["speed_loop", "imu_noise", "native"])
+def test_switch_parameters_take_only_true_or_false(key: str) -> None:
+    """A scenario's boolean plant parameters are refused unless true or false: ``"off"``,
+    ``0`` or ``0.5`` would otherwise silently count as true (or false)."""
+    from hil.errors import ConfigError
+    from hil.plants.base import make_plant
+
+    for bad in ("off", 0, 1, 0.5, None):
+        with pytest.raises(ConfigError, match=f"{key} must be true or false"):
+            make_plant("os4_bench", {key: bad})
+    for good in (True, False):
+        plant = make_plant("os4_bench", {key: good})
+        assert isinstance(plant, OS4BenchPlant)

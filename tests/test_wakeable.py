@@ -57,6 +57,30 @@ def test_filters_reach_the_wrapped_bus() -> None:
         tx.shutdown()
 
 
+def test_recv_0_finds_an_accepted_frame_behind_a_rejected_one() -> None:
+    """Frames queued before a filter change: ``recv(timeout=0)`` skips the rejected one and
+    returns the accepted one behind it (python-can's recv would return None after the first,
+    and the drained descriptor would not wake a select for the second)."""
+    tx, inner = pair()
+    bus = WakeableBus(inner)
+    try:
+        tx.send(can.Message(arbitration_id=0x100, is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x200, is_extended_id=False))
+        assert select.select([bus.fileno()], [], [], 5.0)[0] == [bus.fileno()]
+        for _ in range(500):  # both frames in the wrapper's queue
+            if len(bus._queue) == 2:
+                break
+            select.select([], [], [], 0.01)
+        assert len(bus._queue) == 2
+        bus.set_filters([{"can_id": 0x200, "can_mask": 0x7FF, "extended": False}])
+        msg = bus.recv(0)
+        assert msg is not None and msg.arbitration_id == 0x200
+        assert bus.recv(0) is None
+    finally:
+        bus.shutdown()
+        tx.shutdown()
+
+
 def test_a_bus_with_a_descriptor_is_left_alone(tmp_path: object) -> None:
     from hil.bus.mesh import MeshChannel
 

@@ -82,8 +82,14 @@ class WakeableBus(can.BusABC):
             # drain the wake-ups first, then look: a frame queued after this look writes again
             with contextlib.suppress(BlockingIOError):
                 os.read(self._r, 4096)
-            if q:
-                return q.popleft(), False
+            # this bus's filters are applied here, to every queued frame (frames the wrapped
+            # bus took before a filter change): python-can's recv would give up after one
+            # rejected frame when timeout=0, leaving an accepted one queued behind it with
+            # the wake-up already read
+            while q:
+                msg = q.popleft()
+                if self._matches_filters(msg):
+                    return msg, True
             if self.error is not None:
                 raise can.CanOperationError(f"receive failed: {self.error}") from self.error
             left = None if deadline is None else deadline - time.monotonic()

@@ -368,7 +368,9 @@ class CMGController(McuNode):
         self.u_hold = 0
         self.dac3 = 0
         self.dac4 = 0
-        self.hinf_cycles = 0
+        #: multiply-accumulates of one H∞ tick: the program's terms (43 for the shipped
+        #: design), each costed as the UGV controller costs its own (4 × mul16)
+        self.macs = sum(len(st.terms) for st in self.fixed.program.statements)
         self._cache()
         self.pid = IntPID(PIDGains(self.params.get("KP_S"), self.params.get("KI_S"), 0, 8),
                           out_min=-DAC_MAX, out_max=DAC_MAX, i_limit=DAC_MAX, d_shift=0)
@@ -551,7 +553,7 @@ class CMGController(McuNode):
                 u4, u3 = self.hinf.step_vec([self.ref[1] - b, self.ref[0] - a, y2 - b, y1 - a])
                 self.dac4 = _sat(u4 + self.u_hold, DAC_MAX)
                 self.dac3 = _sat(u3, DAC_MAX)
-                cycles = 15 * 13 * 4 * self.cycles.mul16 + 40 * self.cycles.alu32
+                cycles = self.macs * 4 * self.cycles.mul16 + 40 * self.cycles.alu32
             else:
                 self.mode = CMGMode.SPEED
                 self.dac4 = self.pid.step(self.spd_ref, self.speed)

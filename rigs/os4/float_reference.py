@@ -56,13 +56,14 @@ from rigs.os4.imu_node import IMUNode, serial_delay_samples
 from rigs.os4.motor import TWO_PI, MotorParams, motor_derivative
 from rigs.os4.motor_module import MotorModule, static_map
 from rigs.os4.plant import (
+    GRAVITY_MG,
     MAG_EARTH_MG,
     OS4Params,
     body_rates,
     eq9_accel,
     imu_model_from,
-    rotation,
     rotor_inputs,
+    to_body,
 )
 
 __all__ = ["IDEAL", "RIG", "Fidelity", "MahonyF", "os4_reference", "settling_2pct"]
@@ -360,9 +361,8 @@ def os4_reference(
                 gyr = [g + noise.gyro_sigma * float(z)
                        for g, z in zip(gyr, rng.standard_normal(3), strict=True)]
             if filt is not None:
-                rt = rotation(*eta).T
-                acc = rt @ np.array([0.0, 0.0, 1000.0])
-                mag = rt @ np.array(MAG_EARTH_MG)
+                acc = np.array(to_body(eta[0], eta[1], eta[2], GRAVITY_MG))
+                mag = np.array(to_body(eta[0], eta[1], eta[2], MAG_EARTH_MG))
                 if noise is not None:
                     acc = acc + np.array(noise.accel_bias) \
                         + noise.accel_sigma * rng.standard_normal(3)

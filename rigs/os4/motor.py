@@ -18,12 +18,14 @@ the quantization error never accumulates). Actuator: 10-bit PWM duty → mean vo
 
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
 from hil.errors import ConfigError
+from hil.native import void_function
 from hil.plants.base import PlantModel, SensorFrame, check_substeps
 from hil.protocol.codec import Frame
 
@@ -80,9 +82,9 @@ class MotorParams:
         """d/(η·r³·J_t), 1/rad: the quadratic propeller-load coefficient of eq. (13)."""
         return self.d / (self.eta * self.r**3 * self.J_t)
 
-    @property
+    @cached_property
     def pwm_max(self) -> int:
-        """Largest duty, counts."""
+        """Largest duty, counts (computed once: the plants read it at every PWM frame)."""
         return (1 << self.pwm_bits) - 1
 
     def linearized(self, omega0: float) -> tuple[float, float, float]:
@@ -108,6 +110,9 @@ class OS4MotorPlant(PlantModel):
     :param node: node ID of the motor module driving it.
     :param substeps: RK4 sub-steps per sample period.
     :param params: motor constants (a :class:`MotorParams` or a mapping of its fields).
+    :param omega0: initial motor speed, rad/s.
+    :param native: step through the C kernel (``motor_kernel.c``) when it builds (default;
+        False: always the Python step, which gives the same bits).
     """
 
     name = "os4_motor"
@@ -118,6 +123,7 @@ class OS4MotorPlant(PlantModel):
         substeps: int = 4,
         params: MotorParams | dict[str, Any] | None = None,
         omega0: float = 0.0,
+        native: bool = True,
     ) -> None:
         if isinstance(params, dict):
             try:
@@ -133,6 +139,13 @@ class OS4MotorPlant(PlantModel):
         self.duty = 0  # held PWM duty, counts
         self.voltage_override: float | None = None  # float reference only: unquantized drive
         self._last_count = 0
+        self._kernel = void_function("rigs.os4", "motor_kernel.c", "motor_rk4") if native \
+            else None
+        #: the kernel's state [ω_m, θ_m, drive, dt] and constants [τ, load_coeff] (of
+        #: ``_kernel_p``: rebuilt when :attr:`p` is replaced)
+        self._kx: Any = (ctypes.c_double * 4)()  # Any: its items are floats
+        self._kc: Any = None
+        self._kernel_p: MotorParams | None = None
 
     def actuator_keys(self) -> frozenset[tuple[str, int]]:
         return frozenset({("MOTOR_PWM", self.node)})
@@ -158,13 +171,26 @@ class OS4MotorPlant(PlantModel):
         return self.p.v_bat * self.duty / self.p.pwm_max
 
     def advance(self, dt_s: float) -> None:
+        """RK4 of eq. (13) over ``dt_s`` s in :attr:`substeps` sub-steps, the voltage held.
+
+        ``motor_derivative`` is inlined at each stage with its constants hoisted: the same
+        expression on the same operands in the same order, so the same bits (a test compares
+        it with the stage-by-stage form). When ``motor_kernel.c`` builds (:mod:`hil.native`)
+        the loop runs there, operation for operation (``tests/test_native_kernels.py``).
+        """
         p, u = self.p, self.voltage
+        tau, lc, drive = p.tau, p.load_coeff, u / (p.k_m * p.tau)
+        kern = self._kernel
+        if kern is not None:
+            if self._kernel_p is not p:
+                self._kc, self._kernel_p = (ctypes.c_double * 2)(tau, lc), p
+            x = self._kx
+            x[0], x[1], x[2], x[3] = self.omega, self.theta, drive, dt_s
+            kern(x, self._kc, self.substeps)
+            self.omega, self.theta = x[0], x[1]
+            return
         h = dt_s / self.substeps
         w, th = self.omega, self.theta
-        # motor_derivative inlined at each RK4 stage with its constants hoisted: the same
-        # expression on the same operands in the same order, so the same bits (a test
-        # compares it with the stage-by-stage form); the calls were a tenth of a step
-        tau, lc, drive = p.tau, p.load_coeff, u / (p.k_m * p.tau)
         hh, h6 = 0.5 * h, h / 6.0
         fabs = abs
         for _ in range(self.substeps):

@@ -61,12 +61,14 @@ __all__ = [
     "euler_to_quat",
     "rotation",
     "rotor_inputs",
+    "to_body",
 ]
 
 G0 = 9.80665  # m/s², 1 g
 GYRO_LSB = 1.0 / 2048.0  # rad/s per count (Q11)
 SENTINEL = -32768  # "no data" in an IMU raw field
 MAG_EARTH_MG = (210.0, 0.0, -420.0)  # Earth field in the earth frame (x north, z up), mG (A)
+GRAVITY_MG = (0.0, 0.0, 1000.0)  # specific force at rest in the earth frame (z up), mg
 
 
 @dataclass(frozen=True)
@@ -129,6 +131,27 @@ def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
         [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
         [-st, ct * sf, ct * cf],
     ])
+
+
+def to_body(phi: float, theta: float, psi: float,
+            v: Sequence[float]) -> tuple[float, float, float]:
+    """Rᵀ·v: the earth-frame vector ``v`` in the body frame (R of :func:`rotation`; ZYX Euler
+    angles in rad; ``v`` in any unit, the result in the same).
+
+    Component i is ``(R[0][i]·v0 + R[1][i]·v1) + R[2][i]·v2`` in plain doubles, R's entries
+    computed as :func:`rotation` computes them. Not ``rotation(...).T @ v``: numpy hands that
+    product to its BLAS, whose kernels choose their own summation order and may fuse
+    multiply-adds by CPU, so the last bit (and a count rounded at .5) could differ between
+    machines. On the 2-vCPU EPYC's OpenBLAS 0.3.31 the two agree bit for bit (20,000 random
+    attitudes, 2026-12-18; ``tests/test_os4_plant.py`` checks a sample where numpy is there).
+    """
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    v0, v1, v2 = v[0], v[1], v[2]
+    return ((cp * ct * v0 + sp * ct * v1) + -st * v2,
+            ((cp * st * sf - sp * cf) * v0 + (sp * st * sf + cp * cf) * v1) + ct * sf * v2,
+            ((cp * st * cf + sp * sf) * v0 + (sp * st * cf - cp * sf) * v1) + ct * cf * v2)
 
 
 def euler_to_quat(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
@@ -405,9 +428,9 @@ class OS4BenchPlant(PlantModel):
     def imu_frames(self, step: int) -> list[SensorFrame]:
         """The three IMU raw frames of ``step`` (accel, mag, then gyro: the IMU ticks on it)."""
         im, rng = self.imu, self._rng
-        rt = rotation(*self.eta).T
-        f_b = rt @ np.array([0.0, 0.0, 1000.0])  # specific force at rest on the joint, mg
-        m_b = rt @ np.array(MAG_EARTH_MG)
+        phi, theta, psi = self.eta
+        f_b = to_body(phi, theta, psi, GRAVITY_MG)  # specific force at rest on the joint, mg
+        m_b = to_body(phi, theta, psi, MAG_EARTH_MG)
         w_b = body_rates(self.eta, self.eta_dot)
         n = rng.standard_normal(9)
         acc = [f_b[i] + im.accel_bias[i] + im.accel_sigma * n[i] for i in range(3)]
