@@ -17,6 +17,14 @@ tree, a cProfile of one whole timeline per scenario: tottime shares grouped by m
 top functions (the profiler's own overhead inflates the small calls; the shares are the
 guide, not the absolute times).
 
+``template_floor`` (in the defaults) is the framework's floor: the template rig
+(``rigs/template``: a first-order lag, an integer P loop, one sensor and one actuator frame a
+step) registered as a third-party rig is (a ``hilgate.rigs`` entry point in a temporary
+folder on the workers' path), its ``template_step`` run for 5 s instead of 0.5. Its own work
+(an ``exp``, a multiply and a shift) is nearly nothing, so its µs per step is what the plant
+runner, codec, in-memory bus, node runtime, gateway CAN side and CAN logger cost any one-node
+1 kHz rig; a rig's in-process rate cannot exceed 1 / (that floor).
+
 The JSON has the CPU model, the core count, the load average before and after each scenario,
 the UTC date and every sample.
 
@@ -43,7 +51,26 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
-SCENARIOS = ("os4_motor_step", "os4_recovery_pd", "cmg_ecp750")
+SCENARIOS = ("os4_motor_step", "os4_recovery_pd", "cmg_ecp750", "template_floor")
+FLOOR = "template_floor"
+FLOOR_DURATION_S = 5.0  # the template's 0.5 s is mostly its first steps
+
+
+def _floor_setup(tmp: Path) -> tuple[Path, Path]:
+    """The ``template_floor`` files in ``tmp``: a folder with the template rig's entry point
+    (as ``tests/test_template_rig.py`` registers it) and its scenario at 5 s."""
+    site = tmp / "floor_site"
+    info = site / "hilgate_template_rig-0.0.dist-info"
+    info.mkdir(parents=True, exist_ok=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: hilgate-template-rig\n"
+                                   "Version: 0.0\n")
+    (info / "entry_points.txt").write_text("[hilgate.rigs]\ntemplate = rigs.template\n")
+    text = (ROOT / "rigs" / "template" / "scenarios" / "template_step.yaml").read_text()
+    if "duration_s: 0.5\n" not in text:
+        raise SystemExit("bench_step: the template scenario no longer reads duration_s: 0.5")
+    scenario = tmp / "template_floor.yaml"
+    scenario.write_text(text.replace("duration_s: 0.5\n", f"duration_s: {FLOOR_DURATION_S}\n"))
+    return site, scenario
 PORT0 = 46360  # default first UDP port (--port): the workers use PORT .. PORT + 2
 
 
@@ -125,9 +152,12 @@ def _by_module(st: Any) -> dict[str, Any]:
     }
 
 
-def worker(tree: Path, name: str, port: int, out: Path, profile: bool) -> dict[str, Any]:
-    """Run :func:`run_timeline` in a fresh process on ``tree``'s code."""
-    env = {**os.environ, "PYTHONPATH": str(tree), "MPLBACKEND": "Agg"}
+def worker(tree: Path, name: str, port: int, out: Path, profile: bool,
+           site: Path | None = None) -> dict[str, Any]:
+    """Run :func:`run_timeline` in a fresh process on ``tree``'s code (``site``: a folder put
+    before it on the path, for the floor's entry point)."""
+    path = str(tree) if site is None else os.pathsep.join([str(site), str(tree)])
+    env = {**os.environ, "PYTHONPATH": path, "MPLBACKEND": "Agg"}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", name,
            "--port", str(port), "--worker-out", str(out)]
     if profile:
@@ -172,14 +202,16 @@ def main(argv: list[str] | None = None) -> int:
         "trees": {k: str(v) for k, v in trees.items()}, "scenarios": {},
     }
     with tempfile.TemporaryDirectory(prefix="stp_bench_") as tmp:
+        site, floor = _floor_setup(Path(tmp))
         for name in a.scenarios.split(","):
+            run_name, run_site = (str(floor), site) if name == FLOOR else (name, None)
             samples: dict[str, list[dict[str, Any]]] = {label: [] for label in trees}
             load0 = os.getloadavg()
             for i in range(a.repeat):
                 order = list(trees) if i % 2 == 0 else list(reversed(trees))
                 for j, label in enumerate(order):
-                    r = worker(trees[label], name, a.port + j, Path(tmp) / f"{name}_{i}_{label}",
-                               False)
+                    r = worker(trees[label], run_name, a.port + j,
+                               Path(tmp) / f"{name}_{i}_{label}", False, run_site)
                     print(f"{name} #{i} {label}: {json.dumps(r)}", file=sys.stderr, flush=True)
                     samples[label].append(r)
             entry: dict[str, Any] = {"loadavg_before": load0, "loadavg_after": os.getloadavg()}
@@ -204,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                     entry["speedup_of_min"] = round(
                         b["cpu_us_per_step_min"] / t["cpu_us_per_step_min"], 3)
             if a.profile:
-                prof = worker(ROOT, name, a.port + 2, Path(tmp) / f"{name}_profile", True)
+                prof = worker(ROOT, run_name, a.port + 2, Path(tmp) / f"{name}_profile", True,
+                              run_site)
                 entry["profile_this"] = {k: prof.get(k) for k in (
                     "cpu_us_per_step", "profile", "error") if k in prof}
             doc["scenarios"][name] = entry

@@ -26,3 +26,25 @@ def test_bad_arguments_are_one_line_exit_2(bench: str, args: list[str], says: st
     assert out.returncode == 2, out.stderr[-500:]
     assert says in out.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "x.json").exists()
+
+
+def test_bench_step_floor_runs_the_template_rig_from_its_entry_point(tmp_path: Path) -> None:
+    """``template_floor``: the template rig, registered only through a ``hilgate.rigs`` entry
+    point in the workers' path, runs its scenario at 5 s (5,000 steps) in process; the JSON
+    has its µs per step and the frames it logged."""
+    import json
+
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_step.py"),
+                          "--repeat", "1", "--scenarios", "template_floor", "--port", "46490",
+                          "--out", str(tmp_path / "x.json")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-1500:]
+    entry = json.loads((tmp_path / "x.json").read_text())["scenarios"]["template_floor"]
+    this = entry["this"]
+    assert this["runs_ok"] == 1, this["errors"]
+    assert this["cpu_us_per_step"] > 0
+    assert len(this["frames_sha256"]) == 1
+    line = next(ln for ln in out.stderr.splitlines() if ln.startswith("template_floor #0"))
+    run = json.loads(line.split(": ", 1)[1])
+    assert run["steps"] == 5000 and run["simulated_s"] == 5.0
+    assert run["frames"] >= 2 * 5000  # a sensor and an actuator frame each step
