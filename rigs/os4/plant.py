@@ -60,6 +60,7 @@ __all__ = [
     "eq9_accel",
     "euler_to_quat",
     "rotation",
+    "rotation_rows",
     "rotor_inputs",
     "to_body",
 ]
@@ -121,37 +122,43 @@ def imu_model_from(fields: Mapping[str, Any] | None) -> IMUModel:
                    mag_bias=vec(m.mag_bias))
 
 
-def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
-    """Body → earth rotation matrix R = Rz(ψ)·Ry(θ)·Rx(φ) (ZYX Euler, rad)."""
+Rows = tuple[tuple[float, float, float], tuple[float, float, float],
+             tuple[float, float, float]]
+
+
+def rotation_rows(phi: float, theta: float, psi: float) -> Rows:
+    """The rows of R = Rz(ψ)·Ry(θ)·Rx(φ), body → earth (ZYX Euler angles, rad), as floats:
+    the one place its entries are computed (:func:`rotation`, :func:`to_body`)."""
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
-    return np.array([
-        [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
-        [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
-        [-st, ct * sf, ct * cf],
-    ])
+    return ((cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
+            (sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
+            (-st, ct * sf, ct * cf))
+
+
+def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
+    """Body → earth rotation matrix R = Rz(ψ)·Ry(θ)·Rx(φ) (ZYX Euler, rad)."""
+    return np.array(rotation_rows(phi, theta, psi))
 
 
 def to_body(phi: float, theta: float, psi: float,
             v: Sequence[float]) -> tuple[float, float, float]:
-    """Rᵀ·v: the earth-frame vector ``v`` in the body frame (R of :func:`rotation`; ZYX Euler
-    angles in rad; ``v`` in any unit, the result in the same).
+    """Rᵀ·v: the earth-frame vector ``v`` in the body frame (R of :func:`rotation_rows`;
+    ZYX Euler angles in rad; ``v`` in any unit, the result in the same).
 
-    Component i is ``(R[0][i]·v0 + R[1][i]·v1) + R[2][i]·v2`` in plain doubles, R's entries
-    computed as :func:`rotation` computes them. Not ``rotation(...).T @ v``: numpy hands that
-    product to its BLAS, whose kernels choose their own summation order and may fuse
-    multiply-adds by CPU, so the last bit (and a count rounded at .5) could differ between
-    machines. On the 2-vCPU EPYC's OpenBLAS 0.3.31 the two agree bit for bit (20,000 random
-    attitudes, 2026-12-18; ``tests/test_os4_plant.py`` checks a sample where numpy is there).
+    Component i is ``(R[0][i]·v0 + R[1][i]·v1) + R[2][i]·v2`` in plain doubles. Not
+    ``rotation(...).T @ v``: numpy hands that product to its BLAS, whose kernels choose their
+    own summation order and may fuse multiply-adds by CPU, so the last bit (and a count
+    rounded at .5) could differ between machines. On the 2-vCPU EPYC's OpenBLAS 0.3.31 the
+    two agree bit for bit (150,000 random attitudes and vectors, 2026-12-18;
+    ``tests/test_os4_plant.py`` checks the order, and the product to rounding).
     """
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
+    r0, r1, r2 = rotation_rows(phi, theta, psi)
     v0, v1, v2 = v[0], v[1], v[2]
-    return ((cp * ct * v0 + sp * ct * v1) + -st * v2,
-            ((cp * st * sf - sp * cf) * v0 + (sp * st * sf + cp * cf) * v1) + ct * sf * v2,
-            ((cp * st * cf + sp * sf) * v0 + (sp * st * cf - cp * sf) * v1) + ct * cf * v2)
+    return ((r0[0] * v0 + r1[0] * v1) + r2[0] * v2,
+            (r0[1] * v0 + r1[1] * v1) + r2[1] * v2,
+            (r0[2] * v0 + r1[2] * v1) + r2[2] * v2)
 
 
 def euler_to_quat(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
