@@ -25,13 +25,22 @@ folder on the workers' path), its ``template_step`` run for 5 s instead of 0.5. 
 runner, codec, in-memory bus, node runtime, gateway CAN side and CAN logger cost any one-node
 1 kHz rig; a rig's in-process rate cannot exceed 1 / (that floor).
 
+``--split`` adds, for this tree, ``--repeat`` more runs per scenario with a sampler
+(:class:`hil.bench.split.PartSampler`: the running frame every 0.25 ms, weighted by the CPU
+time used since the last sample) and reports CPU per step by part of the tree: the rig's own
+code (``rigs/``, ``controllers/``: its firmware, plant and gateway extension) against the
+framework's (codec, bus, plant runner, node runtime, gateway, logger), the shares' medians
+applied to the median µs per step of the runs without the sampler. ``rate_if_framework_free``
+is the step period over the rig's own µs: the rate no exchange, however cheap, can exceed
+while the rig's code runs as it is.
+
 The JSON has the CPU model, the core count, the load average before and after each scenario,
 the UTC date and every sample.
 
 Usage::
 
     python benchmarks/bench_step.py --baseline DIR [--repeat 3] [--scenarios a,b]
-        [--profile] [--port P] [--out step.json]
+        [--profile] [--split] [--port P] [--out step.json]
 """
 
 from __future__ import annotations
@@ -74,8 +83,10 @@ def _floor_setup(tmp: Path) -> tuple[Path, Path]:
 PORT0 = 46360  # default first UDP port (--port): the workers use PORT .. PORT + 2
 
 
-def run_timeline(name: str, port: int, out: Path, profile: bool) -> dict[str, Any]:
-    """The worker: one in-process timeline of ``name`` in this process (see the module doc)."""
+def run_timeline(name: str, port: int, out: Path, profile: bool,
+                 split: bool = False) -> dict[str, Any]:
+    """The worker: one in-process timeline of ``name`` in this process (see the module doc);
+    ``split``: sample the timeline by part (:class:`hil.bench.split.PartSampler`)."""
     import cProfile
     import pstats
 
@@ -90,6 +101,11 @@ def run_timeline(name: str, port: int, out: Path, profile: bool) -> dict[str, An
     for s in sc.timeline:
         groups.setdefault(round(s.t * sc.rate_hz), []).append(s)
     prof = cProfile.Profile() if profile else None
+    sampler = None
+    if split:  # (imported here: a baseline tree without the module runs the plain timeline)
+        from hil.bench.split import PartSampler
+
+        sampler = PartSampler(ROOT)
     try:
         assert rig.gcs is not None and rig.logger is not None
         rig.gcs.fetch_params()
@@ -97,6 +113,8 @@ def run_timeline(name: str, port: int, out: Path, profile: bool) -> dict[str, An
         results: dict[str, Any] = {}
         if prof is not None:
             prof.enable()
+        if sampler is not None:
+            sampler.start()
         w0, c0 = time.monotonic(), time.process_time()
         for k in sorted(groups):
             rig.run_until(k)
@@ -108,6 +126,8 @@ def run_timeline(name: str, port: int, out: Path, profile: bool) -> dict[str, An
             prof.disable()
         frames = list(rig.logger.frames)
     finally:
+        if sampler is not None:
+            sampler.stop()
         rig.close()
     digest = hashlib.sha256()
     for f in frames:
@@ -122,6 +142,10 @@ def run_timeline(name: str, port: int, out: Path, profile: bool) -> dict[str, An
     }
     if prof is not None:
         doc["profile"] = _by_module(pstats.Stats(prof))
+    if sampler is not None:
+        doc["split"] = {"samples": sum(sampler.samples.values()),
+                        "shares": {k: round(v, 4) for k, v in sampler.shares().items()},
+                        "period_us": round(sc.duration_s / sc.steps * 1e6, 3)}
     return doc
 
 
@@ -153,7 +177,7 @@ def _by_module(st: Any) -> dict[str, Any]:
 
 
 def worker(tree: Path, name: str, port: int, out: Path, profile: bool,
-           site: Path | None = None) -> dict[str, Any]:
+           site: Path | None = None, split: bool = False) -> dict[str, Any]:
     """Run :func:`run_timeline` in a fresh process on ``tree``'s code (``site``: a folder put
     before it on the path, for the floor's entry point)."""
     path = str(tree) if site is None else os.pathsep.join([str(site), str(tree)])
@@ -162,6 +186,8 @@ def worker(tree: Path, name: str, port: int, out: Path, profile: bool,
            "--port", str(port), "--worker-out", str(out)]
     if profile:
         cmd.append("--profile")
+    if split:
+        cmd.append("--split")
     proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True,
                           timeout=900, check=False)
     if proc.returncode != 0:
@@ -179,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"comma-separated names (default {','.join(SCENARIOS)})")
     ap.add_argument("--profile", action="store_true",
                     help="add a cProfile of this tree per scenario")
+    ap.add_argument("--split", action="store_true",
+                    help="add, for this tree, --repeat sampled runs per scenario: CPU per "
+                         "step by part (the rig's own code against the framework's)")
     ap.add_argument("--port", type=int, default=PORT0,
                     help=f"first of the 3 loopback UDP ports used (default {PORT0})")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
@@ -190,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.worker:
         assert a.worker_out is not None
         a.worker_out.mkdir(parents=True, exist_ok=True)
-        print(json.dumps(run_timeline(a.worker, a.port, a.worker_out, a.profile)))
+        print(json.dumps(run_timeline(a.worker, a.port, a.worker_out, a.profile, a.split)))
         return 0
     from hil.bench.report import cpu_model, emit_json, source_trees
 
@@ -240,9 +269,46 @@ def main(argv: list[str] | None = None) -> int:
                               run_site)
                 entry["profile_this"] = {k: prof.get(k) for k in (
                     "cpu_us_per_step", "profile", "error") if k in prof}
+            if a.split:
+                runs = [worker(ROOT, run_name, a.port + 2, Path(tmp) / f"{name}_split_{i}",
+                               False, run_site, split=True) for i in range(a.repeat)]
+                entry["split_this"] = split_summary(runs, entry["this"]["cpu_us_per_step"])
+                print(f"{name} split: {json.dumps(entry['split_this'])}", file=sys.stderr,
+                      flush=True)
             doc["scenarios"][name] = entry
     doc["loadavg_after"] = os.getloadavg()
     return emit_json(doc, a.out, indent=1)
+
+
+def split_summary(runs: list[dict[str, Any]], cpu_us: float | None) -> dict[str, Any]:
+    """The sampled runs of one scenario (``run_timeline(split=True)``), summarized: the median
+    share of each part (``hil.bench.split.PARTS``), those shares applied to ``cpu_us`` (this
+    tree's median CPU µs per step, from its runs without the sampler), the rig's own code
+    (``rig``) against the rest (the framework), and the rate either would allow alone:
+    ``rate_if_framework_free`` = step period / the rig's µs (no exchange can make the run
+    faster than its own code), ``rate_if_rig_free`` = period / the framework's µs."""
+    ok = [r["split"] for r in runs if "split" in r]
+    doc: dict[str, Any] = {"runs_ok": len(ok), "runs": len(runs),
+                           "samples": [s["samples"] for s in ok],
+                           "errors": [r["error"] for r in runs if "error" in r]}
+    if not ok or not cpu_us:
+        return doc
+    parts = sorted({p for s in ok for p in s["shares"]})
+    shares = {p: statistics.median(s["shares"].get(p, 0.0) for s in ok) for p in parts}
+    total = sum(shares.values()) or 1.0
+    shares = {p: v / total for p, v in sorted(shares.items(), key=lambda kv: -kv[1])}
+    rig = shares.get("rig", 0.0) * cpu_us
+    framework = cpu_us - rig
+    period = ok[0]["period_us"]
+    doc.update({
+        "share_by_part": {p: round(v, 3) for p, v in shares.items()},
+        "us_per_step_by_part": {p: round(v * cpu_us, 1) for p, v in shares.items()},
+        "rig_us_per_step": round(rig, 1), "framework_us_per_step": round(framework, 1),
+        "period_us": period,
+        "rate_if_framework_free": round(period / rig, 1) if rig > 0 else None,
+        "rate_if_rig_free": round(period / framework, 1) if framework > 0 else None,
+    })
+    return doc
 
 
 def _median(xs: list[float]) -> float | None:

@@ -45,7 +45,7 @@ from hil.bus.connection import batch_sender, open_bus
 from hil.errors import ConfigError
 from hil.lifeline import ParentWatch
 from hil.protocol.codec import BadFrame
-from hil.registry import plugin_table
+from hil.registry import check_switches, plugin_table
 from hil.timing import Pacer, RealtimeSession
 
 __all__ = ["FIRMWARES", "NodeRunner", "firmware_class", "known_firmwares", "make_node"]
@@ -114,9 +114,11 @@ def make_node(
 
     ``options`` (a scenario node's extra keys) are passed to the firmware's constructor.
 
-    :raises ConfigError: unknown firmware, or an option it does not take.
+    :raises ConfigError: unknown firmware, an option it does not take, or a value other than
+        true or false for an option its constructor annotates ``bool``.
     """
     cls = firmware_class(firmware)
+    check_switches(f"firmware {firmware}", cls, options or {})
     params = ParamStore(cls.table(), store)
     try:
         return cls(node_id, params, period_s, **(options or {}))

@@ -36,7 +36,7 @@ def test_bench_step_floor_runs_the_template_rig_from_its_entry_point(tmp_path: P
 
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_step.py"),
                           "--repeat", "1", "--scenarios", "template_floor", "--port", "46490",
-                          "--out", str(tmp_path / "x.json")],
+                          "--split", "--out", str(tmp_path / "x.json")],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-1500:]
     entry = json.loads((tmp_path / "x.json").read_text())["scenarios"]["template_floor"]
@@ -48,3 +48,15 @@ def test_bench_step_floor_runs_the_template_rig_from_its_entry_point(tmp_path: P
     run = json.loads(line.split(": ", 1)[1])
     assert run["steps"] == 5000 and run["simulated_s"] == 5.0
     assert run["frames"] >= 2 * 5000  # a sensor and an actuator frame each step
+    # --split: the sampled run's CPU by part; the template's own code (plant, P law) is some
+    # of it, the framework (codec, bus, runner, node runtime, gateway, logger) the rest
+    split = entry["split_this"]
+    assert split["runs_ok"] == 1, split["errors"]
+    assert split["samples"][0] > 100
+    parts = split["share_by_part"]
+    assert 0 < parts["rig"] < 0.5 and parts["codec"] > 0 and parts["node runtime"] > 0
+    assert sum(parts.values()) == pytest.approx(1.0, abs=0.01)
+    assert split["rig_us_per_step"] + split["framework_us_per_step"] == pytest.approx(
+        this["cpu_us_per_step"], abs=0.2)
+    assert split["rate_if_framework_free"] == pytest.approx(
+        1000.0 / split["rig_us_per_step"], rel=0.01)

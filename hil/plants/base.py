@@ -8,7 +8,6 @@ frames drive it, which sensor frames it produces each sample. The plant process
 from __future__ import annotations
 
 import importlib
-import inspect
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -16,7 +15,7 @@ from typing import Any, ClassVar
 
 from hil.errors import ConfigError
 from hil.protocol.codec import Frame
-from hil.registry import plugin_table
+from hil.registry import check_switches, plugin_table
 
 __all__ = [
     "MAX_SUBSTEPS", "PLANTS", "PlantModel", "SensorFrame", "check_substeps", "known_plants",
@@ -130,23 +129,6 @@ def known_plants() -> dict[str, tuple[str, str]]:
     return {**extra, **PLANTS}
 
 
-def _check_switches(name: str, cls: type, kwargs: Mapping[str, Any]) -> None:
-    """Refuse a non-boolean value for a constructor parameter annotated ``bool`` (``native``,
-    ``speed_loop``, ``imu_noise``...): in Python any value is true or false, so ``"off"`` or
-    ``0.5`` would silently mean true.
-
-    :raises ConfigError: the parameter and the value given.
-    """
-    try:
-        params = inspect.signature(cls).parameters
-    except (TypeError, ValueError):  # no signature to read: the constructor checks
-        return
-    for key, value in kwargs.items():
-        p = params.get(key)
-        if p is not None and p.annotation in ("bool", bool) and not isinstance(value, bool):
-            raise ConfigError(f"plant {name}: {key} must be true or false, got {value!r}")
-
-
 def make_plant(name: str, params: Mapping[str, Any] | None = None) -> PlantModel:
     """Build the plant model ``name`` with keyword parameters from a scenario.
 
@@ -168,7 +150,7 @@ def make_plant(name: str, params: Mapping[str, Any] | None = None) -> PlantModel
     if isinstance(timeout, bool) or not isinstance(timeout, int) or not 0 <= timeout <= 10**6:
         raise ConfigError(f"plant {name}: actuator_timeout_periods must be an integer "
                           f"0..1000000 (sample periods; 0 = never), got {timeout!r}")
-    _check_switches(name, cls, kwargs)
+    check_switches(f"plant {name}", cls, kwargs)
     try:
         plant = cls(**kwargs)
     except TypeError as exc:

@@ -131,7 +131,7 @@ def _fast_plan(plan: tuple[_PlanSignal, ...] | None) -> tuple[_FastSignal, ...] 
 
 class EncodedMessage(can.Message):
     """A :class:`can.Message` made by :meth:`Codec.encode`, which keeps the signals it was made
-    from: a codec on the same database decodes it to the same :class:`Frame` as it would from
+    from (in the DBC's order, whatever the caller's): a codec on the same database decodes it to the same :class:`Frame` as it would from
     the bits (built once, then shared by every reader of the message: frames are read-only),
     while the message is still as encoded — same ID, payload and flags, none of error, remote,
     extended or bit-rate switch set (anything else is decoded from the bits). Only messages
@@ -202,7 +202,7 @@ class Codec:
         #: message is exact (:func:`_exact`)
         self._dec: dict[int, _Dec] = {}
         self._enc: dict[str, tuple[int, int, bool, tuple[_FastSignal, ...] | None,
-                                   object | None]] = {}
+                                   object | None, tuple[str, ...]]] = {}
         for msg in self.messages:
             if msg.frame_id & NODE_MASK:
                 raise ProtocolError(f"DBC message {msg.name}: id {msg.frame_id:#x} has node bits")
@@ -214,7 +214,8 @@ class Codec:
             fast = _fast_plan(plan)
             self._dec[msg.frame_id] = (msg.name, msg.length, msg.is_fd, fast, msg)
             self._enc[msg.name] = (msg.frame_id, msg.length, msg.is_fd, fast,
-                                   self.token if msg.exact else None)
+                                   self.token if msg.exact else None,
+                                   tuple(sig[0] for sig in fast or ()))
 
     @property
     def db(self) -> cantools.database.can.Database:
@@ -255,7 +256,7 @@ class Codec:
             raise ProtocolError(f"no frame named {name!r} in the DBC")
         if not 0 <= node <= MAX_NODE:
             raise ProtocolError(f"node id must be 0..{MAX_NODE}, got {node}")
-        base, length, fd, plan, exact_db = known
+        base, length, fd, plan, exact_db, names = known
         fid = base | node
         if plan is not None and len(signals) == len(plan):
             raw = 0
@@ -269,6 +270,8 @@ class Codec:
                     break  # cantools gives the exact refusal
                 raw |= (v & mask) << start
             else:
+                if exact_db is not None and tuple(signals) != names:
+                    signals = {n: signals[n] for n in names}  # the DBC's order, as decoded
                 return EncodedMessage(fid, raw.to_bytes(length, "little"), fd, exact_db,
                                       signals)
         import cantools.database
@@ -315,7 +318,7 @@ class Codec:
                                     m.is_fd, m.bitrate_switch)
                 assert isinstance(bits, Frame)  # unchanged and exact: its bits decode
                 return bits
-            signals = {sig[0]: given[sig[0]] for sig in known[3] or ()}
+            signals = given  # the plan's signals in its order (Codec.encode made it so)
             m._signals = None  # the frame holds them now
         return _frame(known[0], m._aid & NODE_MASK, signals, m.timestamp)
 

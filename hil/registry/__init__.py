@@ -29,14 +29,18 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import importlib.resources
+import inspect
+from collections.abc import Mapping
 from functools import cache
 from importlib.resources.abc import Traversable
+from typing import Any
 
 from hil.errors import ConfigError
 
 __all__ = [
     "ENTRY_POINT_GROUP",
     "SHIPPED_RIGS",
+    "check_switches",
     "plugin_rigs",
     "plugin_table",
     "rig_files",
@@ -105,3 +109,23 @@ def rig_yaml(sub: str) -> dict[str, Traversable]:
     for fname, res in rig_files(".yaml", sub):
         out.setdefault(fname[:-5], res)
     return out
+
+
+def check_switches(what: str, cls: type, kwargs: Mapping[str, Any]) -> None:
+    """Refuse a non-boolean value for a constructor parameter of ``cls`` annotated ``bool``
+    (a plant's ``native``, ``speed_loop``, ``imu_noise``; a firmware option): in Python any
+    value is true or false, so a scenario's ``"off"`` or ``0.5`` would silently mean true.
+    Plants and firmwares found through the name tables are built from scenario values with
+    this check first (:func:`hil.plants.base.make_plant`, :func:`firmware_sim.runner.make_node`).
+
+    :param what: how the error names the thing built (``plant os4_motor``, ``firmware x``).
+    :raises ConfigError: the parameter and the value given.
+    """
+    try:
+        params = inspect.signature(cls).parameters
+    except (TypeError, ValueError):  # no signature to read: the constructor checks
+        return
+    for key, value in kwargs.items():
+        p = params.get(key)
+        if p is not None and p.annotation in ("bool", bool) and not isinstance(value, bool):
+            raise ConfigError(f"{what}: {key} must be true or false, got {value!r}")
