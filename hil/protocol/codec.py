@@ -131,11 +131,12 @@ def _fast_plan(plan: tuple[_PlanSignal, ...] | None) -> tuple[_FastSignal, ...] 
 
 class EncodedMessage(can.Message):
     """A :class:`can.Message` made by :meth:`Codec.encode`, which keeps the signals it was made
-    from (in the DBC's order, whatever the caller's): a codec on the same database decodes it to the same :class:`Frame` as it would from
-    the bits (built once, then shared by every reader of the message: frames are read-only),
-    while the message is still as encoded — same ID, payload and flags, none of error, remote,
-    extended or bit-rate switch set (anything else is decoded from the bits). Only messages
-    whose every accepted value decodes back to itself carry the signals (``_exact``).
+    from (in the DBC's order, whatever the caller's): a codec on the same database decodes it
+    to the same :class:`Frame` as it would from the bits (built once, then shared by every
+    reader of the message: frames are read-only), while the message is still as encoded —
+    same ID, payload and flags, none of error, remote, extended or bit-rate switch set
+    (anything else is decoded from the bits). Only messages whose every accepted value decodes
+    back to itself carry the signals (``_exact``).
     """
 
     __slots__ = ("_aid", "_db", "_fd", "_frame", "_payload", "_signals")
