@@ -6,21 +6,21 @@
 reads this process's CPU time (``time.process_time``) and gives what was used since the last
 sample to the Python frame that was running: a sample taken after the process sat descheduled
 weighs what it used, not the wall time. The innermost frame whose file lies in ``root`` names
-the part (time in
-builtins, the standard library, site packages or a compiled kernel called from there counts
-for the project frame that called it). :func:`part_of` is the rule: the first matching prefix
-of :data:`PARTS`, else ``other``. So ``rig`` is everything under ``rigs/`` and
-``controllers/`` — a rig's firmware, plant and gateway extension and the control laws they run —
-and the rest is the framework's, split by folder.
+the part: time in builtins, the standard library, site packages or a compiled kernel called
+from there counts for the project frame that called it. :func:`part_of` is the rule, the first
+matching prefix of :data:`PARTS`, else ``other``. So ``rig`` is everything under ``rigs/`` and
+``controllers/`` — a rig's firmware, plant and gateway extension and the control laws they
+run — and the rest is the framework's, split by folder (``sampler``: a sample that landed in
+the sampler's own handler).
 
 It takes ``SIGALRM`` while started and gives back the handler and the timer it found. It needs
-no profiler package and costs one short Python call per sample (about 2 µs: at
-0.25 ms, under 1 %). Interrupted system calls are retried (PEP 475), so the sampled code runs as
-it would. The handler runs in the main thread only (CPython delivers signals there), so
-what other threads do is counted for the main thread's frame at that moment: use it on
-single-threaded work, as the in-process timeline is. Python runs a handler between bytecodes:
-a sample that falls inside one long C call is taken when it returns, in the frame that made
-it, which is the frame it belongs to.
+no profiler package and costs one short Python call per sample (about 2 µs: at 0.25 ms, under
+1 %). Interrupted system calls are retried (PEP 475), so the sampled code runs as it would. The
+handler runs in the main thread only (CPython delivers signals there), so what other threads
+do is counted for the main thread's frame at that moment: use it on single-threaded work, as
+the in-process timeline is. Python runs a handler between bytecodes: a sample that falls
+inside one long C call is taken when it returns, in the frame that made it, which is the frame
+it belongs to.
 """
 
 from __future__ import annotations
