@@ -62,8 +62,9 @@ from rigs.os4.plant import (
     body_rates,
     eq9_accel,
     imu_model_from,
+    rotation_rows,
     rotor_inputs,
-    to_body,
+    rows_to_body,
 )
 
 __all__ = ["IDEAL", "RIG", "Fidelity", "MahonyF", "os4_reference", "settling_2pct"]
@@ -361,8 +362,9 @@ def os4_reference(
                 gyr = [g + noise.gyro_sigma * float(z)
                        for g, z in zip(gyr, rng.standard_normal(3), strict=True)]
             if filt is not None:
-                acc = np.array(to_body(eta[0], eta[1], eta[2], GRAVITY_MG))
-                mag = np.array(to_body(eta[0], eta[1], eta[2], MAG_EARTH_MG))
+                rows = rotation_rows(eta[0], eta[1], eta[2])
+                acc = np.array(rows_to_body(rows, GRAVITY_MG))
+                mag = np.array(rows_to_body(rows, MAG_EARTH_MG))
                 if noise is not None:
                     acc = acc + np.array(noise.accel_bias) \
                         + noise.accel_sigma * rng.standard_normal(3)

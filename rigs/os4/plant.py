@@ -62,6 +62,7 @@ __all__ = [
     "rotation",
     "rotation_rows",
     "rotor_inputs",
+    "rows_to_body",
     "to_body",
 ]
 
@@ -128,7 +129,8 @@ Rows = tuple[tuple[float, float, float], tuple[float, float, float],
 
 def rotation_rows(phi: float, theta: float, psi: float) -> Rows:
     """The rows of R = Rz(ψ)·Ry(θ)·Rx(φ), body → earth (ZYX Euler angles, rad), as floats:
-    the one place its entries are computed (:func:`rotation`, :func:`to_body`)."""
+    the one place its entries are computed (:func:`rotation`, :func:`to_body`,
+    :func:`rows_to_body`)."""
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
@@ -154,7 +156,13 @@ def to_body(phi: float, theta: float, psi: float,
     two agree bit for bit (150,000 random attitudes and vectors, 2026-12-18;
     ``tests/test_os4_plant.py`` checks the order, and the product to rounding).
     """
-    r0, r1, r2 = rotation_rows(phi, theta, psi)
+    return rows_to_body(rotation_rows(phi, theta, psi), v)
+
+
+def rows_to_body(rows: Rows, v: Sequence[float]) -> tuple[float, float, float]:
+    """:func:`to_body` with R's rows already computed (:func:`rotation_rows`), for several
+    vectors at one attitude: the same sums in the same order."""
+    r0, r1, r2 = rows
     v0, v1, v2 = v[0], v[1], v[2]
     return ((r0[0] * v0 + r1[0] * v1) + r2[0] * v2,
             (r0[1] * v0 + r1[1] * v1) + r2[1] * v2,
@@ -435,9 +443,9 @@ class OS4BenchPlant(PlantModel):
     def imu_frames(self, step: int) -> list[SensorFrame]:
         """The three IMU raw frames of ``step`` (accel, mag, then gyro: the IMU ticks on it)."""
         im, rng = self.imu, self._rng
-        phi, theta, psi = self.eta
-        f_b = to_body(phi, theta, psi, GRAVITY_MG)  # specific force at rest on the joint, mg
-        m_b = to_body(phi, theta, psi, MAG_EARTH_MG)
+        rows = rotation_rows(*self.eta)  # once for both vectors
+        f_b = rows_to_body(rows, GRAVITY_MG)  # specific force at rest on the joint, mg
+        m_b = rows_to_body(rows, MAG_EARTH_MG)
         w_b = body_rates(self.eta, self.eta_dot)
         n = rng.standard_normal(9)
         acc = [f_b[i] + im.accel_bias[i] + im.accel_sigma * n[i] for i in range(3)]
